@@ -1,0 +1,1 @@
+//! Benchmarks of the RSU; see `policy.rs` (criterion) and `peers/` (ONNX Runtime comparison).

@@ -1,0 +1,383 @@
+//! The little map geometry the observation builder needs, so the runtime never depends on the
+//! simulator: the junction area, and each route's centre line with where it enters and leaves the
+//! junction.
+//!
+//! [`JunctionGeometry`] is the trait the builder reads; [`RouteMap`] is a fixed-capacity
+//! implementation that any map source (hil_sim's built-in maps, a SUMO network, a surveyed
+//! junction) can fill at set-up time.
+
+use heapless::Vec as HVec;
+
+/// Most points in one route's centre line.
+pub const MAX_PATH_POINTS: usize = 64;
+/// Most routes (entry → exit movements) in one map.
+pub const MAX_ROUTES: usize = 48;
+/// Most corners of the junction polygon.
+pub const MAX_POLYGON_POINTS: usize = 32;
+
+/// Where a point lies relative to a route's centre line.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Projection {
+    /// Arc length of the nearest centre-line point from the path's start, m.
+    pub s: f32,
+    /// Signed distance from the centre line, m, positive to the left of travel.
+    pub lateral: f32,
+    /// Heading of the centre line there, rad.
+    pub heading: f32,
+}
+
+/// What the observation builder needs to know about a junction.
+pub trait JunctionGeometry {
+    /// Centre of the junction area (map frame, m).
+    fn centre(&self) -> [f32; 2];
+    /// Radius of the smallest centre-based circle that covers the junction area, m.
+    fn radius(&self) -> f32;
+    /// Number of approaches (roads meeting at the junction).
+    fn approach_count(&self) -> u32;
+    /// Whether a point lies inside the junction area.
+    fn contains(&self, p: [f32; 2]) -> bool;
+    /// The route from approach `entry` to approach `exit`, if the map has that movement.
+    fn route(&self, entry: u8, exit: u8) -> Option<&RoutePath>;
+}
+
+/// Why a route or map could not be built.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GeometryError {
+    /// A path needs at least 2 points.
+    TooFewPoints,
+    /// More points, routes or polygon corners than the fixed capacity.
+    OverCapacity,
+    /// A coordinate is NaN or infinite.
+    NonFinite,
+    /// Two consecutive path points coincide.
+    DegenerateSegment,
+    /// The junction entry/exit arc lengths are not `0 ≤ entry ≤ exit ≤ length`.
+    BadJunctionSpan,
+    /// The same entry → exit route was added twice.
+    DuplicateRoute,
+}
+
+impl core::fmt::Display for GeometryError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            GeometryError::TooFewPoints => "a route path needs at least 2 points",
+            GeometryError::OverCapacity => "more points, routes or corners than the map capacity",
+            GeometryError::NonFinite => "a map coordinate is NaN or infinite",
+            GeometryError::DegenerateSegment => "two consecutive path points coincide",
+            GeometryError::BadJunctionSpan => {
+                "junction entry/exit arc lengths must satisfy 0 <= entry <= exit <= path length"
+            }
+            GeometryError::DuplicateRoute => "the same entry -> exit route was added twice",
+        })
+    }
+}
+
+impl std::error::Error for GeometryError {}
+
+/// A route's centre line: a polyline from the start of the control zone through the junction to
+/// the end of the exit lane, with the arc lengths where it enters and leaves the junction area.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RoutePath {
+    points: HVec<[f32; 2], MAX_PATH_POINTS>,
+    /// Cumulative arc length at each point.
+    s: HVec<f32, MAX_PATH_POINTS>,
+    s_entry: f32,
+    s_exit: f32,
+}
+
+impl RoutePath {
+    /// A path through `points`, entering the junction at arc length `s_entry` and leaving it at
+    /// `s_exit` (both from the first point, m).
+    pub fn new(points: &[[f32; 2]], s_entry: f32, s_exit: f32) -> Result<RoutePath, GeometryError> {
+        if points.len() < 2 {
+            return Err(GeometryError::TooFewPoints);
+        }
+        if points.len() > MAX_PATH_POINTS {
+            return Err(GeometryError::OverCapacity);
+        }
+        if points.iter().flatten().any(|v| !v.is_finite())
+            || !(s_entry.is_finite() && s_exit.is_finite())
+        {
+            return Err(GeometryError::NonFinite);
+        }
+        let mut pts = HVec::new();
+        let mut s = HVec::new();
+        let mut acc = 0.0f32;
+        for (i, p) in points.iter().enumerate() {
+            if i > 0 {
+                let q = points[i - 1];
+                let d = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
+                if d < 1e-4 {
+                    return Err(GeometryError::DegenerateSegment);
+                }
+                acc += d;
+            }
+            // Capacity was checked above, so neither push can fail.
+            pts.push(*p).map_err(|_| GeometryError::OverCapacity)?;
+            s.push(acc).map_err(|_| GeometryError::OverCapacity)?;
+        }
+        if !(0.0 <= s_entry && s_entry <= s_exit && s_exit <= acc + 1e-3) {
+            return Err(GeometryError::BadJunctionSpan);
+        }
+        Ok(RoutePath {
+            points: pts,
+            s,
+            s_entry,
+            s_exit,
+        })
+    }
+
+    /// The centre-line points.
+    pub fn points(&self) -> &[[f32; 2]] {
+        &self.points
+    }
+
+    /// Total arc length, m.
+    pub fn length(&self) -> f32 {
+        self.s.last().copied().unwrap_or(0.0)
+    }
+
+    /// Arc length where the path enters the junction area, m.
+    pub fn s_entry(&self) -> f32 {
+        self.s_entry
+    }
+
+    /// Arc length where the path leaves the junction area, m.
+    pub fn s_exit(&self) -> f32 {
+        self.s_exit
+    }
+
+    /// Heading of the first segment (the direction of approach), rad.
+    pub fn entry_heading(&self) -> f32 {
+        segment_heading(self.points[0], self.points[1])
+    }
+
+    /// The nearest point of the centre line to `p`.
+    pub fn project(&self, p: [f32; 2]) -> Projection {
+        let mut best = (f32::INFINITY, 0.0f32, 0.0f32, 0usize);
+        for i in 0..self.points.len() - 1 {
+            let (a, b) = (self.points[i], self.points[i + 1]);
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let len2 = dx * dx + dy * dy;
+            let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0);
+            let (cx, cy) = (a[0] + t * dx, a[1] + t * dy);
+            let d2 = (p[0] - cx).powi(2) + (p[1] - cy).powi(2);
+            if d2 < best.0 {
+                let cross = dx * (p[1] - a[1]) - dy * (p[0] - a[0]);
+                let lateral = d2.sqrt().copysign(cross);
+                best = (d2, self.s[i] + t * len2.sqrt(), lateral, i);
+            }
+        }
+        let i = best.3;
+        Projection {
+            s: best.1,
+            lateral: best.2,
+            heading: segment_heading(self.points[i], self.points[i + 1]),
+        }
+    }
+
+    /// The centre-line point and heading at arc length `s` (clamped to the path).
+    pub fn point_at(&self, s: f32) -> ([f32; 2], f32) {
+        let n = self.points.len();
+        let mut i = 0;
+        while i + 2 < n && self.s[i + 1] < s {
+            i += 1;
+        }
+        let (a, b) = (self.points[i], self.points[i + 1]);
+        let seg = self.s[i + 1] - self.s[i];
+        let t = ((s - self.s[i]) / seg).clamp(0.0, 1.0);
+        (
+            [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])],
+            segment_heading(a, b),
+        )
+    }
+
+    /// Heading of the centre line at arc length `s` (clamped to the path), rad.
+    pub fn heading_at(&self, s: f32) -> f32 {
+        let n = self.points.len();
+        let mut i = 0;
+        while i + 2 < n && self.s[i + 1] < s {
+            i += 1;
+        }
+        segment_heading(self.points[i], self.points[i + 1])
+    }
+}
+
+fn segment_heading(a: [f32; 2], b: [f32; 2]) -> f32 {
+    (b[1] - a[1]).atan2(b[0] - a[0])
+}
+
+/// Wraps an angle to `(-π, π]`.
+pub fn wrap_angle(a: f32) -> f32 {
+    let tau = core::f32::consts::TAU;
+    let mut x = a % tau;
+    if x > core::f32::consts::PI {
+        x -= tau;
+    } else if x <= -core::f32::consts::PI {
+        x += tau;
+    }
+    x
+}
+
+/// A junction with its routes, in fixed capacity: the runtime's own [`JunctionGeometry`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct RouteMap {
+    centre: [f32; 2],
+    radius: f32,
+    approaches: u32,
+    polygon: HVec<[f32; 2], MAX_POLYGON_POINTS>,
+    routes: HVec<(u8, u8, RoutePath), MAX_ROUTES>,
+}
+
+impl RouteMap {
+    /// A map whose junction area is the polygon `area` (at least 3 corners, any orientation) with
+    /// `approaches` roads meeting; routes are added with [`RouteMap::add_route`].
+    pub fn new(area: &[[f32; 2]], approaches: u32) -> Result<RouteMap, GeometryError> {
+        if area.len() < 3 {
+            return Err(GeometryError::TooFewPoints);
+        }
+        if area.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(GeometryError::NonFinite);
+        }
+        let polygon = HVec::from_slice(area).map_err(|_| GeometryError::OverCapacity)?;
+        let n = area.len() as f32;
+        let centre = [
+            area.iter().map(|p| p[0]).sum::<f32>() / n,
+            area.iter().map(|p| p[1]).sum::<f32>() / n,
+        ];
+        let radius = area
+            .iter()
+            .map(|p| ((p[0] - centre[0]).powi(2) + (p[1] - centre[1]).powi(2)).sqrt())
+            .fold(0.0, f32::max);
+        Ok(RouteMap {
+            centre,
+            radius,
+            approaches,
+            polygon,
+            routes: HVec::new(),
+        })
+    }
+
+    /// Adds the route from approach `entry` to approach `exit`.
+    pub fn add_route(&mut self, entry: u8, exit: u8, path: RoutePath) -> Result<(), GeometryError> {
+        if self.routes.iter().any(|r| r.0 == entry && r.1 == exit) {
+            return Err(GeometryError::DuplicateRoute);
+        }
+        self.routes
+            .push((entry, exit, path))
+            .map_err(|_| GeometryError::OverCapacity)
+    }
+
+    /// All routes as `(entry, exit, path)`.
+    pub fn routes(&self) -> impl Iterator<Item = (u8, u8, &RoutePath)> {
+        self.routes.iter().map(|r| (r.0, r.1, &r.2))
+    }
+
+    /// The junction polygon.
+    pub fn polygon(&self) -> &[[f32; 2]] {
+        &self.polygon
+    }
+}
+
+impl JunctionGeometry for RouteMap {
+    fn centre(&self) -> [f32; 2] {
+        self.centre
+    }
+
+    fn radius(&self) -> f32 {
+        self.radius
+    }
+
+    fn approach_count(&self) -> u32 {
+        self.approaches
+    }
+
+    fn contains(&self, p: [f32; 2]) -> bool {
+        // Even-odd rule.
+        let poly = &self.polygon;
+        let mut inside = false;
+        let mut j = poly.len() - 1;
+        for i in 0..poly.len() {
+            let (a, b) = (poly[i], poly[j]);
+            if (a[1] > p[1]) != (b[1] > p[1]) {
+                let x = a[0] + (p[1] - a[1]) / (b[1] - a[1]) * (b[0] - a[0]);
+                if p[0] < x {
+                    inside = !inside;
+                }
+            }
+            j = i;
+        }
+        inside
+    }
+
+    fn route(&self, entry: u8, exit: u8) -> Option<&RoutePath> {
+        self.routes
+            .iter()
+            .find(|r| r.0 == entry && r.1 == exit)
+            .map(|r| &r.2)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn l_path() -> RoutePath {
+        RoutePath::new(&[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]], 5.0, 15.0).unwrap()
+    }
+
+    #[test]
+    fn projection_gives_arc_length_side_and_heading() {
+        let p = l_path();
+        assert_eq!(p.length(), 20.0);
+        let a = p.project([3.0, 1.0]);
+        assert!((a.s - 3.0).abs() < 1e-6 && (a.lateral - 1.0).abs() < 1e-6);
+        assert!(a.heading.abs() < 1e-6);
+        let b = p.project([11.0, 6.0]);
+        assert!((b.s - 16.0).abs() < 1e-5 && (b.lateral + 1.0).abs() < 1e-5);
+        assert!((b.heading - core::f32::consts::FRAC_PI_2).abs() < 1e-6);
+        assert!((p.heading_at(14.0) - core::f32::consts::FRAC_PI_2).abs() < 1e-6);
+        assert!(p.heading_at(-5.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn bad_paths_are_refused() {
+        assert_eq!(
+            RoutePath::new(&[[0.0, 0.0]], 0.0, 0.0),
+            Err(GeometryError::TooFewPoints)
+        );
+        assert_eq!(
+            RoutePath::new(&[[0.0, 0.0], [f32::NAN, 1.0]], 0.0, 0.0),
+            Err(GeometryError::NonFinite)
+        );
+        assert_eq!(
+            RoutePath::new(&[[0.0, 0.0], [0.0, 0.0]], 0.0, 0.0),
+            Err(GeometryError::DegenerateSegment)
+        );
+        assert_eq!(
+            RoutePath::new(&[[0.0, 0.0], [1.0, 0.0]], 0.8, 0.5),
+            Err(GeometryError::BadJunctionSpan)
+        );
+        let many = [[0.0f32, 0.0]; MAX_PATH_POINTS + 1];
+        assert_eq!(
+            RoutePath::new(&many, 0.0, 0.0),
+            Err(GeometryError::OverCapacity)
+        );
+    }
+
+    #[test]
+    fn polygon_contains_and_routes_are_unique() {
+        let mut m =
+            RouteMap::new(&[[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], 4).unwrap();
+        assert!(m.contains([0.0, 0.5]));
+        assert!(!m.contains([1.5, 0.0]));
+        assert!((m.radius() - 2f32.sqrt()).abs() < 1e-6);
+        m.add_route(0, 2, l_path()).unwrap();
+        assert_eq!(
+            m.add_route(0, 2, l_path()),
+            Err(GeometryError::DuplicateRoute)
+        );
+        assert!(m.route(0, 2).is_some() && m.route(2, 0).is_none());
+        assert!((wrap_angle(3.0 * core::f32::consts::PI) - core::f32::consts::PI).abs() < 1e-5);
+    }
+}

@@ -1,0 +1,261 @@
+use super::*;
+use crate::obs::{build, validate_frame, CLIP};
+use crate::synthetic;
+
+/// Random observations that look like the builder's output: values within the clip range,
+/// `present` flags 0 or 1, and padded slots all zero.
+fn random_obs(rng: &mut Rng, veh_present: usize, ped_present: usize) -> Observation {
+    let mut o = Observation::ZERO;
+    for v in o.values.iter_mut() {
+        *v = rng.range(-1.5, 1.5) as f32;
+    }
+    for k in 0..K_VEH {
+        let at = VEH_AT + k * VEH_DIM;
+        if k < veh_present {
+            o.values[at] = 1.0;
+        } else {
+            o.values[at..at + VEH_DIM].fill(0.0);
+        }
+    }
+    for p in 0..P_PED {
+        let at = PED_AT + p * PED_DIM;
+        if p < ped_present {
+            o.values[at] = 1.0;
+        } else {
+            o.values[at..at + PED_DIM].fill(0.0);
+        }
+    }
+    // Now and then an extreme but legal value.
+    if rng.uniform() < 0.2 {
+        let i = rng.below(OBS_DIM as u64) as usize;
+        o.values[i] = if rng.uniform() < 0.5 { CLIP } else { -CLIP };
+    }
+    o
+}
+
+fn max_err(policy: &mut Policy, file: &WeightFile, batch: &[Observation]) -> f64 {
+    let mut actions = [Action::default(); MAX_CAVS];
+    policy.forward(batch, &mut actions).unwrap();
+    let mut worst = 0.0f64;
+    for (o, a) in batch.iter().zip(&actions) {
+        let r = reference_forward(file, o);
+        worst = worst
+            .max((f64::from(a.accel) - r[0]).abs())
+            .max((f64::from(a.steer_rate) - r[1]).abs());
+    }
+    worst
+}
+
+#[test]
+fn forward_matches_the_reference_on_thousands_of_inputs() {
+    let mut rng = Rng::new(2024);
+    let archs = [
+        Architecture::default(),
+        Architecture {
+            hidden: vec![64, 48, 40],
+            d_model: 32,
+            heads: 4,
+            ..Architecture::default()
+        },
+        Architecture {
+            hidden: vec![37],
+            d_model: 12,
+            heads: 3,
+            ..Architecture::default()
+        },
+        Architecture {
+            hidden: vec![128, 128],
+            d_model: 0,
+            heads: 0,
+            ..Architecture::default()
+        },
+    ];
+    let mut checked = 0;
+    for (ai, arch) in archs.iter().enumerate() {
+        for role in Role::ALL {
+            let file = random_weights(role, 11 + ai as u64, arch);
+            for kernel in Kernel::supported() {
+                let mut p = Policy::with_kernel(&file, kernel).unwrap();
+                assert_eq!(p.kernel(), kernel);
+                let cases = if ai == 0 { 120 } else { 40 };
+                for _ in 0..cases {
+                    let n = 1 + rng.below(MAX_CAVS as u64) as usize;
+                    let batch: Vec<Observation> = (0..n)
+                        .map(|_| {
+                            // Include fully padded (no vehicles, no pedestrians) token sets.
+                            let v = rng.below(K_VEH as u64 + 1) as usize;
+                            let q = rng.below(P_PED as u64 + 1) as usize;
+                            random_obs(&mut rng, v, q)
+                        })
+                        .collect();
+                    let err = max_err(&mut p, &file, &batch);
+                    assert!(
+                        err <= 1e-5,
+                        "arch {ai} {role} {kernel:?}: max abs error {err}"
+                    );
+                    checked += n;
+                }
+            }
+        }
+    }
+    assert!(checked >= 3000, "checked {checked} inputs");
+}
+
+#[test]
+fn forward_matches_the_reference_on_built_observations_including_empty_token_sets() {
+    let map = synthetic::cross_map();
+    let file = random_weights(Role::Straight, 5, &Architecture::default());
+    let mut p = Policy::new(&file).unwrap();
+    for seed in 0..300u64 {
+        // Frames from only the CAVs (empty token sets) up to full frames.
+        let objects = [3usize, 8, 40, 64][seed as usize % 4];
+        let f = synthetic::busy_frame(seed, 3, objects, &map);
+        let valid = validate_frame(&f).unwrap();
+        let mut batch = [Observation::ZERO; 3];
+        for (c, o) in batch.iter_mut().enumerate() {
+            build(&valid, c, &map, o).unwrap();
+        }
+        let err = max_err(&mut p, &file, &batch);
+        assert!(err <= 1e-5, "seed {seed}: {err}");
+    }
+    // A lone CAV with no other road user at all: only the ego token is present.
+    let f = synthetic::busy_frame(1, 1, 1, &map);
+    let mut o = Observation::ZERO;
+    build(&validate_frame(&f).unwrap(), 0, &map, &mut o).unwrap();
+    assert_eq!(o.mask().iter().filter(|&&m| m).count(), 1);
+    assert!(max_err(&mut p, &file, &[o]) <= 1e-5);
+}
+
+#[test]
+fn batched_equals_one_at_a_time() {
+    let mut rng = Rng::new(9);
+    let file = random_weights(Role::Left, 3, &Architecture::default());
+    let mut p = Policy::new(&file).unwrap();
+    let batch: Vec<Observation> = (0..MAX_CAVS)
+        .map(|i| random_obs(&mut rng, i, i % 5))
+        .collect();
+    let mut together = [Action::default(); MAX_CAVS];
+    p.forward(&batch, &mut together).unwrap();
+    for (o, t) in batch.iter().zip(&together) {
+        let mut single = [Action::default()];
+        p.forward(core::slice::from_ref(o), &mut single).unwrap();
+        assert!(
+            (single[0].accel - t.accel).abs() < 1e-6
+                && (single[0].steer_rate - t.steer_rate).abs() < 1e-6
+        );
+    }
+}
+
+#[test]
+fn zero_output_projection_leaves_the_mlp_policy_unchanged() {
+    let mut rng = Rng::new(77);
+    let with = random_weights(Role::Right, 8, &Architecture::default());
+    let mut zeroed = with.clone();
+    for name in ["attn.out.weight", "attn.out.bias"] {
+        zeroed.tensor_mut(name).unwrap().data.fill(0.0);
+    }
+    // The same trunk and head with no attention branch at all.
+    let mut mlp = WeightFile::zeros(
+        Architecture {
+            d_model: 0,
+            heads: 0,
+            ..Architecture::default()
+        }
+        .header(Role::Right),
+    );
+    for t in &mut mlp.tensors {
+        t.data
+            .clone_from(&with.tensor(t.name.as_str()).unwrap().data);
+    }
+    let (mut a, mut b, mut c) = (
+        Policy::new(&zeroed).unwrap(),
+        Policy::new(&mlp).unwrap(),
+        Policy::new(&with).unwrap(),
+    );
+    let batch: Vec<Observation> = (0..4).map(|i| random_obs(&mut rng, 2 * i, i)).collect();
+    let (mut xa, mut xb, mut xc) = (
+        [Action::default(); 4],
+        [Action::default(); 4],
+        [Action::default(); 4],
+    );
+    a.forward(&batch, &mut xa).unwrap();
+    b.forward(&batch, &mut xb).unwrap();
+    c.forward(&batch, &mut xc).unwrap();
+    assert_eq!(xa, xb);
+    assert_ne!(xa, xc, "a non-zero branch does change the actions");
+}
+
+#[test]
+fn actions_stay_within_the_limits() {
+    let mut rng = Rng::new(4);
+    let mut arch = Architecture::default();
+    arch.action_low = [-8.0, -0.3];
+    arch.action_high = [2.0, 0.5];
+    let file = random_weights(Role::Left, 1, &arch);
+    let mut p = Policy::new(&file).unwrap();
+    for _ in 0..200 {
+        let mut o = random_obs(&mut rng, 8, 4);
+        for v in o.values.iter_mut() {
+            *v *= 3.0; // push the pre-activations far out
+        }
+        let mut a = [Action::default()];
+        p.forward(&[o], &mut a).unwrap();
+        assert!((-8.0..=2.0).contains(&a[0].accel) && (-0.3..=0.5).contains(&a[0].steer_rate));
+    }
+}
+
+#[test]
+fn misuse_and_bad_files_give_errors() {
+    let file = random_weights(Role::Left, 1, &Architecture::default());
+    let mut p = Policy::new(&file).unwrap();
+    let obs = [Observation::ZERO; MAX_CAVS + 1];
+    let mut actions = [Action::default(); MAX_CAVS + 1];
+    assert_eq!(
+        p.forward(&obs, &mut actions),
+        Err(PolicyError::BatchTooLarge {
+            batch: MAX_CAVS + 1
+        })
+    );
+    assert_eq!(
+        p.forward(&obs[..3], &mut actions[..2]),
+        Err(PolicyError::OutputTooShort { batch: 3, room: 2 })
+    );
+    assert_eq!(p.forward(&[], &mut []), Ok(()));
+    let mut wide = Architecture::default();
+    wide.hidden = vec![MAX_HIDDEN_WIDTH + 1];
+    let e = Policy::new(&random_weights(Role::Left, 1, &wide)).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            PolicyError::Weights(WeightsError::CapacityExceeded { .. })
+        ),
+        "{e}"
+    );
+    let mut other = random_weights(Role::Left, 1, &Architecture::default());
+    other.header.layout_hash ^= 1;
+    let e = Policy::new(&other).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            PolicyError::Weights(WeightsError::LayoutHashMismatch { .. })
+        ),
+        "{e}"
+    );
+    let mut nan = random_weights(Role::Left, 1, &Architecture::default());
+    nan.tensors[2].data[5] = f32::NAN;
+    assert!(matches!(
+        Policy::new(&nan),
+        Err(PolicyError::Weights(WeightsError::NonFiniteValue { .. }))
+    ));
+}
+
+#[test]
+fn random_weights_are_seeded() {
+    let a = random_weights(Role::Left, 1, &Architecture::default());
+    assert_eq!(a, random_weights(Role::Left, 1, &Architecture::default()));
+    assert_ne!(a, random_weights(Role::Left, 2, &Architecture::default()));
+    assert_ne!(
+        a.tensors[0].data,
+        random_weights(Role::Right, 1, &Architecture::default()).tensors[0].data
+    );
+}

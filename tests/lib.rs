@@ -1,0 +1,1 @@
+//! Cross-crate integration tests; the tests themselves are in `tests/tests/`.
