@@ -456,11 +456,16 @@ pub fn validate_frame(frame: &BevFrame) -> Result<ValidFrame<'_>, ObsError> {
         });
     }
     let objects = frame.objects();
+    // Duplicate ids: a 1024-bit filter of the ids seen so far; only a hit is checked by a scan.
+    let mut seen = [0u64; 16];
     for (i, o) in objects.iter().enumerate() {
         check_object(i as u8, o)?;
-        if objects[..i].iter().any(|p| p.id == o.id) {
+        let h = (o.id.wrapping_mul(0x9E37_79B1) >> 22) as usize;
+        let (word, bit) = (h / 64, 1u64 << (h % 64));
+        if seen[word] & bit != 0 && objects[..i].iter().any(|p| p.id == o.id) {
             return Err(ObsError::DuplicateObjectId { id: o.id });
         }
+        seen[word] |= bit;
     }
     let cavs = frame.cavs();
     for (i, c) in cavs.iter().enumerate() {
@@ -610,10 +615,15 @@ pub fn build(
     let (sin_a, cos_a) = entry_h.sin_cos();
     let (dx, dy) = (ego.x - c[0], ego.y - c[1]);
     let rel_h = wrap_angle(ego.heading - entry_h);
+    // Objects beyond the covering circle cannot be inside: skip the polygon test for them.
+    let (r2, centre) = (map.radius() * map.radius(), map.centre());
     let occupancy = objects
         .iter()
         .enumerate()
-        .filter(|&(i, o)| i != ego_i && map.contains([o.x, o.y]))
+        .filter(|&(i, o)| {
+            let d2 = (o.x - centre[0]).powi(2) + (o.y - centre[1]).powi(2);
+            i != ego_i && d2 <= r2 && map.contains([o.x, o.y])
+        })
         .count();
     let ahead = wrap_angle(route.heading_at(proj.s + LOOKAHEAD_M) - proj.heading);
     v[0] = ego.speed() / V_NORM;

@@ -106,7 +106,9 @@ fn cross_path(entry: u8, exit: u8) -> RoutePath {
 
 /// A seeded busy frame: `objects` road users (at most 64), about three quarters vehicles on random
 /// routes and one quarter pedestrians near the corners; the first `cavs` vehicles (at most 8) are
-/// CAVs approaching the junction, with V2I reports.
+/// CAVs approaching the junction, with V2I reports, whose roles go left, straight, right in turn.
+///
+/// Only for maps whose routes follow [`cross_role`] (the synthetic [`cross_map`]).
 pub fn busy_frame(seed: u64, cavs: usize, objects: usize, map: &RouteMap) -> BevFrame {
     let mut rng = Rng::new(seed);
     let objects = objects.clamp(cavs, MAX_OBJECTS);
@@ -121,7 +123,18 @@ pub fn busy_frame(seed: u64, cavs: usize, objects: usize, map: &RouteMap) -> Bev
         ..BevFrame::EMPTY
     };
     for i in 0..vehicles {
-        let (entry, exit, path) = routes[rng.below(routes.len() as u64) as usize];
+        let (entry, exit, path) = if i < cavs {
+            // CAVs take the roles in turn (left, straight, right, left, …), so every CAV count
+            // from 3 up runs all three role policies: the benchmark's worst case, every time.
+            let want = Role::ALL[i % 3];
+            let of_role: heapless::Vec<&(u8, u8, &RoutePath), 48> = routes
+                .iter()
+                .filter(|r| cross_role(r.0, r.1) == Some(want))
+                .collect();
+            *of_role[rng.below(of_role.len() as u64) as usize]
+        } else {
+            routes[rng.below(routes.len() as u64) as usize]
+        };
         let s = if i < cavs {
             rng.range(10.0, f64::from(path.s_entry()) + 4.0) as f32
         } else {

@@ -1,5 +1,6 @@
 //! The one numerical kernel of the forward pass: a batched dense layer `Y = X Wᵀ + b`, optionally
-//! followed by ReLU, with `W` stored transposed.
+//! followed by ReLU, with `W` stored transposed (`[n_in][n_out]`, see [`pack`]), so that one input
+//! multiplies a contiguous run of outputs.
 //!
 //! The body is written once, generically, and compiled three times: portable (whatever the
 //! build target allows), and with AVX2+FMA or AVX-512 enabled for CPUs that have them, chosen at
@@ -98,9 +99,6 @@ unsafe fn dense_avx512(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], rel
     dense_impl::<true>(layer, x, rows, y, relu)
 }
 
-/// Output columns per register tile.
-const COLS: usize = 32;
-
 #[inline(always)]
 fn madd<const FMA: bool>(acc: f32, x: f32, w: f32) -> f32 {
     if FMA {
@@ -110,62 +108,126 @@ fn madd<const FMA: bool>(acc: f32, x: f32, w: f32) -> f32 {
     }
 }
 
+/// Most inputs of a layer the kernel handles without splitting (the runtime's widest layer is
+/// `MAX_HIDDEN_WIDTH`).
+const MAX_IN: usize = 1024;
+const _: () = assert!(
+    super::MAX_HIDDEN_WIDTH as usize <= MAX_IN
+        && super::MAX_D_MODEL as usize <= MAX_IN
+        && crate::obs::OBS_DIM <= MAX_IN
+);
+
 #[inline(always)]
 fn dense_impl<const FMA: bool>(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], relu: bool) {
     let mut r = 0;
     while r < rows {
-        match rows - r {
-            1 => rows_impl::<1, FMA>(layer, x, r, y, relu),
-            2 => rows_impl::<2, FMA>(layer, x, r, y, relu),
-            3 => rows_impl::<3, FMA>(layer, x, r, y, relu),
-            _ => rows_impl::<4, FMA>(layer, x, r, y, relu),
-        }
-        r += (rows - r).min(4);
+        // Tiles of R rows × C columns keep R·C/16 independent accumulators in flight: enough to
+        // hide the FMA latency, few enough to stay in registers.
+        let step = match rows - r {
+            1 => rows_impl::<1, 128, FMA>(layer, x, r, y, relu),
+            2 => rows_impl::<2, 64, FMA>(layer, x, r, y, relu),
+            3 => rows_impl::<3, 32, FMA>(layer, x, r, y, relu),
+            _ => rows_impl::<4, 32, FMA>(layer, x, r, y, relu),
+        };
+        r += step;
     }
 }
 
-/// Rows `r0 .. r0 + R` of the output.
+/// Rows `r0 .. r0 + R` of the output, in tiles of `C` columns; returns `R`.
 #[inline(always)]
-fn rows_impl<const R: usize, const FMA: bool>(
+fn rows_impl<const R: usize, const C: usize, const FMA: bool>(
     layer: &Dense,
     x: &[f32],
     r0: usize,
     y: &mut [f32],
     relu: bool,
-) {
+) -> usize {
     let (n_in, n_out) = (layer.n_in, layer.n_out);
     let xs: [&[f32]; R] = core::array::from_fn(|j| &x[(r0 + j) * n_in..(r0 + j + 1) * n_in]);
-    let mut col = 0;
-    while col + COLS <= n_out {
-        let mut acc = [[0.0f32; COLS]; R];
-        for a in acc.iter_mut() {
-            a.copy_from_slice(&layer.b[col..col + COLS]);
-        }
-        for i in 0..n_in {
-            let w = &layer.wt[i * n_out + col..i * n_out + col + COLS];
-            for j in 0..R {
-                let xv = xs[j][i];
-                for (a, &wv) in acc[j].iter_mut().zip(w) {
-                    *a = madd::<FMA>(*a, xv, wv);
-                }
-            }
-        }
-        for (j, a) in acc.iter().enumerate() {
-            let out = &mut y[(r0 + j) * n_out + col..(r0 + j) * n_out + col + COLS];
-            for (o, &v) in out.iter_mut().zip(a) {
-                *o = if relu { v.max(0.0) } else { v };
-            }
-        }
-        col += COLS;
+    // Inputs that are zero in all R rows contribute nothing: padded observation slots and ReLU
+    // zeros are skipped. The list is built without branches.
+    debug_assert!(
+        n_in <= MAX_IN,
+        "layer wider than the kernel's input capacity"
+    );
+    let mut live = [0u16; MAX_IN];
+    let mut n_live = 0;
+    for i in 0..n_in.min(MAX_IN) {
+        live[n_live] = i as u16;
+        n_live += usize::from(xs.iter().any(|r| r[i] != 0.0));
     }
-    // The remaining columns (fewer than a tile): one at a time.
+    let live = &live[..n_live];
+    let mut col = 0;
+    while col + C <= n_out {
+        tile::<R, C, FMA>(layer, &xs, live, col, y, r0, relu);
+        col += C;
+    }
+    while col + PANEL <= n_out {
+        tile::<R, PANEL, FMA>(layer, &xs, live, col, y, r0, relu);
+        col += PANEL;
+    }
+    // The remaining columns (fewer than a panel): one at a time.
     for c in col..n_out {
-        for j in 0..R {
+        for (j, xr) in xs.iter().enumerate() {
             let mut acc = layer.b[c];
-            for (i, &xv) in xs[j].iter().enumerate() {
-                acc = madd::<FMA>(acc, xv, layer.wt[i * n_out + c]);
+            for &i in live {
+                let i = i as usize;
+                acc = madd::<FMA>(acc, xr[i], layer.wt[i * n_out + c]);
             }
             y[(r0 + j) * n_out + c] = if relu { acc.max(0.0) } else { acc };
         }
     }
+    R
+}
+
+/// Columns `col .. col + C` of rows `r0 .. r0 + R`.
+///
+/// Written so that LLVM keeps `acc` in registers: fixed-size arrays indexed only by loops with
+/// constant trip counts. (Indexing accumulators by a run-time panel number, or a panel-major weight
+/// layout with one pointer per panel, were measured and spill to the stack: 3–10× slower.)
+#[inline(always)]
+fn tile<const R: usize, const C: usize, const FMA: bool>(
+    layer: &Dense,
+    xs: &[&[f32]; R],
+    live: &[u16],
+    col: usize,
+    y: &mut [f32],
+    r0: usize,
+    relu: bool,
+) {
+    let n_out = layer.n_out;
+    let mut acc = [[0.0f32; C]; R];
+    for a in acc.iter_mut() {
+        a.copy_from_slice(&layer.b[col..col + C]);
+    }
+    for &i in live {
+        let i = i as usize;
+        let w = &layer.wt[i * n_out + col..i * n_out + col + C];
+        for j in 0..R {
+            let xv = xs[j][i];
+            for (a, &wv) in acc[j].iter_mut().zip(w) {
+                *a = madd::<FMA>(*a, xv, wv);
+            }
+        }
+    }
+    for (j, a) in acc.iter().enumerate() {
+        let out = &mut y[(r0 + j) * n_out + col..(r0 + j) * n_out + col + C];
+        for (o, &v) in out.iter_mut().zip(a) {
+            *o = if relu { v.max(0.0) } else { v };
+        }
+    }
+}
+
+/// Output columns per accumulator (one 512-bit register of f32).
+const PANEL: usize = 16;
+
+/// Packs `W` (row-major `[n_out][n_in]`, f64) into the kernel's layout: `Wᵀ` in f32.
+pub(super) fn pack(w: &[f64], n_out: usize, n_in: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; n_out * n_in];
+    for o in 0..n_out {
+        for i in 0..n_in {
+            out[i * n_out + o] = w[o * n_in + i] as f32;
+        }
+    }
+    out
 }

@@ -7,7 +7,7 @@
 //! CAVs of one frame that share this role) without touching the heap.
 //!
 //! Two things are done at load time that make the hot path cheaper without changing its result:
-//! the weights are stored transposed for the kernel, and the token embedding is folded into the
+//! the weights are packed into panels for the kernel, and the token embedding is folded into the
 //! query, key and value projections (the embedding is linear, so `W_k (W_e t + b_e) + b_k =
 //! (W_k W_e) t + (W_k b_e + b_k)`, computed in f64). [`reference_forward`] is the plain,
 //! unfolded f64 implementation of FORMAT.md that the tests hold this one to.
@@ -67,6 +67,61 @@ pub fn expectations() -> Expectations {
 /// Reads and validates a weight file's bytes against the runtime's [`expectations`].
 pub fn parse_weights(bytes: &[u8]) -> Result<WeightFile, WeightsError> {
     WeightFile::parse(bytes, &expectations())
+}
+
+/// Why a directory of role policies could not be loaded.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum LoadError {
+    /// The file could not be read.
+    Io {
+        /// The role whose file it is.
+        role: Role,
+        /// What the OS said.
+        kind: std::io::ErrorKind,
+    },
+    /// The file was read but refused.
+    Policy {
+        /// The role whose file it is.
+        role: Role,
+        /// Why.
+        error: PolicyError,
+    },
+}
+
+impl fmt::Display for LoadError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match *self {
+            LoadError::Io { role, kind } => write!(f, "{role}.rsuw: cannot read: {kind}"),
+            LoadError::Policy { role, error } => write!(f, "{role}.rsuw: {error}"),
+        }
+    }
+}
+
+impl std::error::Error for LoadError {}
+
+/// Loads `left.rsuw`, `straight.rsuw` and `right.rsuw` from a directory, each validated and
+/// checked to be trained for its role. Set-up only: reads files and allocates.
+pub fn load_dir(dir: &std::path::Path) -> Result<[Policy; 3], LoadError> {
+    let load = |role: Role| -> Result<Policy, LoadError> {
+        let path = dir.join(format!("{}.rsuw", role.name())); // ok: set-up
+        let bytes = std::fs::read(&path).map_err(|e| LoadError::Io {
+            role,
+            kind: e.kind(),
+        })?;
+        let file = parse_weights(&bytes).map_err(|e| LoadError::Policy {
+            role,
+            error: e.into(),
+        })?;
+        if file.header.role != role {
+            let error = PolicyError::RoleMismatch {
+                expected: role,
+                found: file.header.role,
+            };
+            return Err(LoadError::Policy { role, error });
+        }
+        Policy::new(&file).map_err(|error| LoadError::Policy { role, error })
+    };
+    Ok([load(Role::Left)?, load(Role::Straight)?, load(Role::Right)?])
 }
 
 /// One CAV's action (paper eq. 2), within the limits of the weight file.
@@ -138,11 +193,12 @@ impl From<WeightsError> for PolicyError {
     }
 }
 
-/// A linear layer `y = W x + b` stored as `Wᵀ` (`[n_in][n_out]`) for the kernel.
+/// A linear layer `y = W x + b`, with `W` packed for the kernel ([`kernel::pack`]).
 #[derive(Clone, Debug)]
 struct Dense {
     n_in: usize,
     n_out: usize,
+    /// `W`, packed.
     wt: Vec<f32>,
     b: Vec<f32>,
 }
@@ -150,16 +206,10 @@ struct Dense {
 impl Dense {
     /// From `W` as `[n_out][n_in]` f64 values and `b`.
     fn from_rows(n_out: usize, n_in: usize, w: &[f64], b: &[f64]) -> Dense {
-        let mut wt = vec![0.0f32; n_in * n_out];
-        for o in 0..n_out {
-            for i in 0..n_in {
-                wt[i * n_out + o] = w[o * n_in + i] as f32;
-            }
-        }
         Dense {
             n_in,
             n_out,
-            wt,
+            wt: kernel::pack(w, n_out, n_in),
             b: b.iter().map(|&v| v as f32).collect(),
         }
     }
