@@ -205,6 +205,11 @@ pub enum WeightsError {
         /// The tensor that overlaps it.
         second: TensorName,
     },
+    /// A byte of padding (outside the table and every tensor) is not zero.
+    NonZeroPadding {
+        /// Its offset.
+        offset: u64,
+    },
     /// A parameter is NaN or infinite.
     NonFiniteValue {
         /// The tensor.
@@ -299,6 +304,9 @@ impl fmt::Display for WeightsError {
             ),
             OverlappingTensors { first, second } => {
                 write!(f, "tensors {first} and {second} overlap")
+            }
+            NonZeroPadding { offset } => {
+                write!(f, "padding byte at offset {offset} is not zero")
             }
             NonFiniteValue { name, index } => {
                 write!(f, "tensor {name} has a NaN or infinite value at index {index}")

@@ -919,6 +919,27 @@ fn read_table(b: &[u8], raw: &RawHeader) -> Result<Vec<TableEntry>, WeightsError
             byte_len,
         });
     }
+    // Every byte of the data region outside the tensors is zero padding.
+    let mut spans: Vec<(usize, usize)> = entries
+        .iter()
+        .map(|e| (e.offset, e.offset + e.byte_len))
+        .collect();
+    spans.sort_unstable();
+    let mut at = raw.data_offset;
+    for (start, end) in spans.into_iter().chain([(data_end, data_end)]) {
+        if let Some(i) = b[at..start].iter().position(|&c| c != 0) {
+            return Err(WeightsError::NonZeroPadding {
+                offset: (at + i) as u64,
+            });
+        }
+        at = end;
+    }
+    // Likewise the bytes between the table's end and the data region.
+    if let Some(i) = b[table_end..raw.data_offset].iter().position(|&c| c != 0) {
+        return Err(WeightsError::NonZeroPadding {
+            offset: (table_end + i) as u64,
+        });
+    }
     Ok(entries)
 }
 
