@@ -154,7 +154,8 @@ fn rows_impl<const R: usize, const C: usize, const FMA: bool>(
     let mut n_live = 0;
     for i in 0..n_in.min(MAX_IN) {
         live[n_live] = i as u16;
-        n_live += usize::from(xs.iter().any(|r| r[i] != 0.0));
+        // `|` rather than `any`: no short-circuit, so no branch to mispredict.
+        n_live += usize::from(xs.iter().fold(false, |nz, r| nz | (r[i] != 0.0)));
     }
     let live = &live[..n_live];
     let mut col = 0;
