@@ -115,8 +115,7 @@ impl<G: JunctionGeometry> Controller<G> {
                 }
             }
         }
-        for r in 0..3 {
-            let n = counts[r];
+        for (r, &n) in counts.iter().enumerate() {
             if n == 0 {
                 continue;
             }

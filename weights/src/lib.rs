@@ -767,7 +767,7 @@ fn check_header(h: &Header) -> Result<(), WeightsError> {
             return Err(bad(field, v));
         }
     }
-    if (h.d_model == 0) != (h.heads == 0) || (h.heads > 0 && h.d_model % h.heads != 0) {
+    if (h.d_model == 0) != (h.heads == 0) || (h.heads > 0 && !h.d_model.is_multiple_of(h.heads)) {
         return Err(bad(HeaderField::Heads, h.heads));
     }
     for a in 0..2 {
@@ -843,7 +843,7 @@ fn read_table(b: &[u8], raw: &RawHeader) -> Result<Vec<TableEntry>, WeightsError
     }
     let table_end = HEADER_SIZE + TABLE_ENTRY_SIZE * raw.tensor_count;
     let data_end = raw.file_size - CHECKSUM_SIZE;
-    if raw.data_offset % ALIGN != 0 || raw.data_offset < table_end || raw.data_offset > data_end {
+    if !raw.data_offset.is_multiple_of(ALIGN) || raw.data_offset < table_end || raw.data_offset > data_end {
         return Err(WeightsError::BadHeader {
             field: HeaderField::DataOffset,
             value: raw.data_offset as u64,
@@ -888,7 +888,7 @@ fn read_table(b: &[u8], raw: &RawHeader) -> Result<Vec<TableEntry>, WeightsError
                 found: byte_len,
             });
         }
-        if offset % ALIGN as u64 != 0 {
+        if !offset.is_multiple_of(ALIGN as u64) {
             return Err(WeightsError::MisalignedTensor { name, offset });
         }
         let in_bounds = offset >= raw.data_offset as u64

@@ -6,7 +6,7 @@ use weights::WeightFile;
 
 use crate::obs::Observation;
 
-fn param<'a>(file: &'a WeightFile, name: &str) -> Vec<f64> {
+fn param(file: &WeightFile, name: &str) -> Vec<f64> {
     file.tensor(name)
         .map(|t| t.data.iter().map(|&v| f64::from(v)).collect())
         .unwrap_or_default()

@@ -188,9 +188,11 @@ fn zero_output_projection_leaves_the_mlp_policy_unchanged() {
 #[test]
 fn actions_stay_within_the_limits() {
     let mut rng = Rng::new(4);
-    let mut arch = Architecture::default();
-    arch.action_low = [-8.0, -0.3];
-    arch.action_high = [2.0, 0.5];
+    let arch = Architecture {
+        action_low: [-8.0, -0.3],
+        action_high: [2.0, 0.5],
+        ..Architecture::default()
+    };
     let file = random_weights(Role::Left, 1, &arch);
     let mut p = Policy::new(&file).unwrap();
     for _ in 0..200 {
@@ -221,8 +223,10 @@ fn misuse_and_bad_files_give_errors() {
         Err(PolicyError::OutputTooShort { batch: 3, room: 2 })
     );
     assert_eq!(p.forward(&[], &mut []), Ok(()));
-    let mut wide = Architecture::default();
-    wide.hidden = vec![MAX_HIDDEN_WIDTH + 1];
+    let wide = Architecture {
+        hidden: vec![MAX_HIDDEN_WIDTH + 1],
+        ..Architecture::default()
+    };
     let e = Policy::new(&random_weights(Role::Left, 1, &wide)).unwrap_err();
     assert!(
         matches!(
