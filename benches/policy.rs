@@ -51,7 +51,9 @@ fn tick(c: &mut Criterion) {
     for n in [1usize, 2, 3, 8] {
         let policies = Role::ALL.map(|r| Policy::new(&random_weights(r, 1, &arch)).unwrap());
         let map = synthetic::cross_map();
-        let frames: Vec<_> = (0..64).map(|s| synthetic::busy_frame(s, n, 40, &map)).collect();
+        let frames: Vec<_> = (0..64)
+            .map(|s| synthetic::busy_frame(s, n, 40, &map))
+            .collect();
         let mut rsu = Controller::new(map, policies).unwrap();
         let mut out = CommandFrame::EMPTY;
         let mut i = 0;

@@ -843,7 +843,10 @@ fn read_table(b: &[u8], raw: &RawHeader) -> Result<Vec<TableEntry>, WeightsError
     }
     let table_end = HEADER_SIZE + TABLE_ENTRY_SIZE * raw.tensor_count;
     let data_end = raw.file_size - CHECKSUM_SIZE;
-    if !raw.data_offset.is_multiple_of(ALIGN) || raw.data_offset < table_end || raw.data_offset > data_end {
+    if !raw.data_offset.is_multiple_of(ALIGN)
+        || raw.data_offset < table_end
+        || raw.data_offset > data_end
+    {
         return Err(WeightsError::BadHeader {
             field: HeaderField::DataOffset,
             value: raw.data_offset as u64,

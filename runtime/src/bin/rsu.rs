@@ -260,6 +260,28 @@ struct BenchReport {
     allocations: u64,
     frees: u64,
     allocator_counting: bool,
+    /// Interruptions the platform itself causes: gaps seen by a bare busy loop, per second.
+    platform_gaps_over_20us_per_s: f64,
+    /// The same, over 100 µs.
+    platform_gaps_over_100us_per_s: f64,
+}
+
+/// Spins for `secs` reading the clock and counts the gaps longer than 20 µs and 100 µs, per
+/// second: what the OS and hypervisor take from a thread that never blocks. It bounds from below
+/// what any tick's tail percentiles can be on this machine.
+fn platform_gaps(secs: f64) -> (f64, f64) {
+    let start = Instant::now();
+    let mut last = start;
+    let (mut over20, mut over100) = (0u64, 0u64);
+    while start.elapsed().as_secs_f64() < secs {
+        let now = Instant::now();
+        let gap = (now - last).as_nanos();
+        over20 += u64::from(gap > 20_000);
+        over100 += u64::from(gap > 100_000);
+        last = now;
+    }
+    let t = start.elapsed().as_secs_f64();
+    (over20 as f64 / t, over100 as f64 / t)
 }
 
 fn parse_kernel(name: &str) -> Result<Kernel, String> {
@@ -360,6 +382,7 @@ fn bench(a: &BenchArgs) -> Result<(), String> {
     }
     let mean_us = samples.iter().sum::<u64>() as f64 / samples.len() as f64 / 1000.0;
     samples.sort_unstable();
+    let (gaps20, gaps100) = platform_gaps(1.0);
     let report = BenchReport {
         cavs: a.cavs,
         objects: a.objects,
@@ -374,6 +397,8 @@ fn bench(a: &BenchArgs) -> Result<(), String> {
         allocations: counts.allocs,
         frees: counts.frees,
         allocator_counting: alloc_count::is_installed(),
+        platform_gaps_over_20us_per_s: gaps20,
+        platform_gaps_over_100us_per_s: gaps100,
     };
     if a.json {
         println!(
@@ -382,9 +407,9 @@ fn bench(a: &BenchArgs) -> Result<(), String> {
         );
     } else {
         println!(
-            "{} CAVs, {} objects, {} ticks, kernel {}: p50 {:.2} µs, p99 {:.2} µs, p99.9 {:.2} µs, max {:.2} µs; {} allocations",
+            "{} CAVs, {} objects, {} ticks, kernel {}: p50 {:.2} µs, p99 {:.2} µs, p99.9 {:.2} µs, max {:.2} µs; {} allocations; platform gaps >20 µs: {:.0}/s, >100 µs: {:.0}/s",
             report.cavs, report.objects, report.ticks, report.kernel, report.p50_us, report.p99_us, report.p999_us,
-            report.max_us, report.allocations
+            report.max_us, report.allocations, report.platform_gaps_over_20us_per_s, report.platform_gaps_over_100us_per_s
         );
     }
     Ok(())

@@ -4,8 +4,8 @@
 //!
 //! The body is written once, generically, and compiled three times: portable (whatever the
 //! build target allows), and with AVX2+FMA or AVX-512 enabled for CPUs that have them, chosen at
-//! run time ([`Kernel::detect`]). It works on register tiles of up to 4 rows × 32 outputs, so each
-//! weight is loaded once per 4 rows and the accumulators never leave registers.
+//! run time ([`Kernel::detect`]). It works on register tiles of up to 4 rows × 128 outputs, so each
+//! weight is loaded once per tile of rows and the accumulators never leave registers.
 
 use super::Dense;
 
@@ -69,7 +69,7 @@ impl Kernel {
     pub(super) fn dense(self, layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], relu: bool) {
         debug_assert!(x.len() >= rows * layer.n_in && y.len() >= rows * layer.n_out);
         match self {
-            Kernel::Portable => dense_impl::<false>(layer, x, rows, y, relu),
+            Kernel::Portable => dense_impl::<false, false>(layer, x, rows, y, relu),
             #[cfg(target_arch = "x86_64")]
             // SAFETY: a policy only holds this variant if `is_supported` found AVX2 and FMA on
             // this CPU (`Policy::with_kernel`).
@@ -78,7 +78,7 @@ impl Kernel {
             // SAFETY: as above, for AVX-512F.
             Kernel::Avx512 => unsafe { dense_avx512(layer, x, rows, y, relu) },
             #[cfg(not(target_arch = "x86_64"))]
-            _ => dense_impl::<false>(layer, x, rows, y, relu),
+            _ => dense_impl::<false, false>(layer, x, rows, y, relu),
         }
     }
 }
@@ -88,7 +88,7 @@ impl Kernel {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn dense_avx2(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], relu: bool) {
-    dense_impl::<true>(layer, x, rows, y, relu)
+    dense_impl::<true, false>(layer, x, rows, y, relu)
 }
 
 /// # Safety
@@ -96,7 +96,7 @@ unsafe fn dense_avx2(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], relu:
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn dense_avx512(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], relu: bool) {
-    dense_impl::<true>(layer, x, rows, y, relu)
+    dense_impl::<true, true>(layer, x, rows, y, relu)
 }
 
 #[inline(always)]
@@ -118,16 +118,27 @@ const _: () = assert!(
 );
 
 #[inline(always)]
-fn dense_impl<const FMA: bool>(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], relu: bool) {
+fn dense_impl<const FMA: bool, const WIDE: bool>(
+    layer: &Dense,
+    x: &[f32],
+    rows: usize,
+    y: &mut [f32],
+    relu: bool,
+) {
     let mut r = 0;
     while r < rows {
-        // Tiles of R rows × C columns keep R·C/16 independent accumulators in flight: enough to
-        // hide the FMA latency, few enough to stay in registers.
-        let step = match rows - r {
-            1 => rows_impl::<1, 128, FMA>(layer, x, r, y, relu),
-            2 => rows_impl::<2, 64, FMA>(layer, x, r, y, relu),
-            3 => rows_impl::<3, 32, FMA>(layer, x, r, y, relu),
-            _ => rows_impl::<4, 32, FMA>(layer, x, r, y, relu),
+        // Tiles of R rows × C columns keep R·C/16 (AVX-512) or R·C/8 (AVX2) independent
+        // accumulators in flight: enough to hide the FMA latency, few enough to stay in the 32
+        // (WIDE) or 16 vector registers. Sizes measured on the development machine.
+        let step = match (rows - r, WIDE) {
+            (1, true) => rows_impl::<1, 128, FMA>(layer, x, r, y, relu),
+            (2, true) => rows_impl::<2, 128, FMA>(layer, x, r, y, relu),
+            (3, true) => rows_impl::<3, 64, FMA>(layer, x, r, y, relu),
+            (_, true) => rows_impl::<4, 64, FMA>(layer, x, r, y, relu),
+            (1, false) => rows_impl::<1, 64, FMA>(layer, x, r, y, relu),
+            (2, false) => rows_impl::<2, 32, FMA>(layer, x, r, y, relu),
+            (3, false) => rows_impl::<3, 32, FMA>(layer, x, r, y, relu),
+            (_, false) => rows_impl::<4, 16, FMA>(layer, x, r, y, relu),
         };
         r += step;
     }
