@@ -61,32 +61,7 @@ enum Command {
         file: PathBuf,
     },
     /// Time observation + policy ticks for N CAVs on a synthetic busy frame.
-    Bench {
-        /// CAVs served per tick (1 to 8).
-        #[arg(long, default_value_t = 3)]
-        cavs: usize,
-        /// Timed ticks.
-        #[arg(long, default_value_t = 100_000)]
-        ticks: usize,
-        /// Road users in the frame, CAVs included.
-        #[arg(long, default_value_t = 40)]
-        objects: usize,
-        /// Untimed ticks first.
-        #[arg(long, default_value_t = 2_000)]
-        warmup: usize,
-        /// Directory with left/straight/right.rsuw (default: random weights, seed 1).
-        #[arg(long)]
-        weights: Option<PathBuf>,
-        /// Seed of the synthetic frames.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Kernel to use: auto, portable, avx2, avx512.
-        #[arg(long, default_value = "auto")]
-        kernel: String,
-        /// Print one JSON object (otherwise a short table).
-        #[arg(long)]
-        json: bool,
-    },
+    Bench(BenchArgs),
     /// Run one policy on raw observations: IN holds rows of 123 little-endian f32, OUT gets rows
     /// of 2 (acceleration, steering rate).
     Forward {
@@ -119,25 +94,7 @@ fn main() -> ExitCode {
             heads,
         } => random_weights(seed, &out, hidden, d_model, heads),
         Command::Inspect { file } => inspect(&file),
-        Command::Bench {
-            cavs,
-            ticks,
-            objects,
-            warmup,
-            weights,
-            seed,
-            kernel,
-            json,
-        } => bench(&BenchArgs {
-            cavs,
-            ticks,
-            objects,
-            warmup,
-            weights,
-            seed,
-            kernel,
-            json,
-        }),
+        Command::Bench(args) => bench(&args),
         Command::Forward {
             weights,
             obs,
@@ -234,14 +191,31 @@ fn inspect(path: &Path) -> Result<(), String> {
     Ok(())
 }
 
+#[derive(clap::Args)]
 struct BenchArgs {
+    /// CAVs served per tick (1 to 8).
+    #[arg(long, default_value_t = 3)]
     cavs: usize,
+    /// Timed ticks.
+    #[arg(long, default_value_t = 100_000)]
     ticks: usize,
+    /// Road users in the frame, CAVs included.
+    #[arg(long, default_value_t = 40)]
     objects: usize,
+    /// Untimed ticks first.
+    #[arg(long, default_value_t = 2_000)]
     warmup: usize,
+    /// Directory with left/straight/right.rsuw (default: random weights, seed 1).
+    #[arg(long)]
     weights: Option<PathBuf>,
+    /// Seed of the synthetic frames.
+    #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Kernel to use: auto, portable, avx2, avx512.
+    #[arg(long, default_value = "auto")]
     kernel: String,
+    /// Print one JSON object (otherwise a short table).
+    #[arg(long)]
     json: bool,
 }
 
