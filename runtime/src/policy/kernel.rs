@@ -66,19 +66,31 @@ impl Kernel {
     /// `y[r] = W x[r] + b` for `rows` rows (then ReLU if `relu`). `x` holds `rows × n_in` values,
     /// `y` `rows × n_out`.
     #[inline]
-    pub(super) fn dense(self, layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], relu: bool) {
+    ///
+    /// `live` is scratch of at least `layer.n_in` entries (the caller owns it, so nothing is
+    /// zeroed or allocated per call).
+    pub(super) fn dense(
+        self,
+        layer: &Dense,
+        x: &[f32],
+        rows: usize,
+        y: &mut [f32],
+        relu: bool,
+        live: &mut [u16],
+    ) {
         debug_assert!(x.len() >= rows * layer.n_in && y.len() >= rows * layer.n_out);
+        debug_assert!(live.len() >= layer.n_in);
         match self {
-            Kernel::Portable => dense_impl::<false, false>(layer, x, rows, y, relu),
+            Kernel::Portable => dense_impl::<false, false>(layer, x, rows, y, relu, live),
             #[cfg(target_arch = "x86_64")]
             // SAFETY: a policy only holds this variant if `is_supported` found AVX2 and FMA on
             // this CPU (`Policy::with_kernel`).
-            Kernel::Avx2Fma => unsafe { dense_avx2(layer, x, rows, y, relu) },
+            Kernel::Avx2Fma => unsafe { dense_avx2(layer, x, rows, y, relu, live) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above, for AVX-512F.
-            Kernel::Avx512 => unsafe { dense_avx512(layer, x, rows, y, relu) },
+            Kernel::Avx512 => unsafe { dense_avx512(layer, x, rows, y, relu, live) },
             #[cfg(not(target_arch = "x86_64"))]
-            _ => dense_impl::<false, false>(layer, x, rows, y, relu),
+            _ => dense_impl::<false, false>(layer, x, rows, y, relu, live),
         }
     }
 }
@@ -87,16 +99,30 @@ impl Kernel {
 /// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn dense_avx2(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], relu: bool) {
-    dense_impl::<true, false>(layer, x, rows, y, relu)
+unsafe fn dense_avx2(
+    layer: &Dense,
+    x: &[f32],
+    rows: usize,
+    y: &mut [f32],
+    relu: bool,
+    live: &mut [u16],
+) {
+    dense_impl::<true, false>(layer, x, rows, y, relu, live)
 }
 
 /// # Safety
 /// The CPU must support AVX-512F, AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn dense_avx512(layer: &Dense, x: &[f32], rows: usize, y: &mut [f32], relu: bool) {
-    dense_impl::<true, true>(layer, x, rows, y, relu)
+unsafe fn dense_avx512(
+    layer: &Dense,
+    x: &[f32],
+    rows: usize,
+    y: &mut [f32],
+    relu: bool,
+    live: &mut [u16],
+) {
+    dense_impl::<true, true>(layer, x, rows, y, relu, live)
 }
 
 #[inline(always)]
@@ -108,15 +134,6 @@ fn madd<const FMA: bool>(acc: f32, x: f32, w: f32) -> f32 {
     }
 }
 
-/// Most inputs of a layer the kernel handles without splitting (the runtime's widest layer is
-/// `MAX_HIDDEN_WIDTH`).
-const MAX_IN: usize = 1024;
-const _: () = assert!(
-    super::MAX_HIDDEN_WIDTH as usize <= MAX_IN
-        && super::MAX_D_MODEL as usize <= MAX_IN
-        && crate::obs::OBS_DIM <= MAX_IN
-);
-
 #[inline(always)]
 fn dense_impl<const FMA: bool, const WIDE: bool>(
     layer: &Dense,
@@ -124,6 +141,7 @@ fn dense_impl<const FMA: bool, const WIDE: bool>(
     rows: usize,
     y: &mut [f32],
     relu: bool,
+    live: &mut [u16],
 ) {
     let mut r = 0;
     while r < rows {
@@ -131,14 +149,14 @@ fn dense_impl<const FMA: bool, const WIDE: bool>(
         // accumulators in flight: enough to hide the FMA latency, few enough to stay in the 32
         // (WIDE) or 16 vector registers. Sizes measured on the development machine.
         let step = match (rows - r, WIDE) {
-            (1, true) => rows_impl::<1, 128, FMA>(layer, x, r, y, relu),
-            (2, true) => rows_impl::<2, 128, FMA>(layer, x, r, y, relu),
-            (3, true) => rows_impl::<3, 64, FMA>(layer, x, r, y, relu),
-            (_, true) => rows_impl::<4, 64, FMA>(layer, x, r, y, relu),
-            (1, false) => rows_impl::<1, 64, FMA>(layer, x, r, y, relu),
-            (2, false) => rows_impl::<2, 32, FMA>(layer, x, r, y, relu),
-            (3, false) => rows_impl::<3, 32, FMA>(layer, x, r, y, relu),
-            (_, false) => rows_impl::<4, 16, FMA>(layer, x, r, y, relu),
+            (1, true) => rows_impl::<1, 128, FMA>(layer, x, r, y, relu, live),
+            (2, true) => rows_impl::<2, 128, FMA>(layer, x, r, y, relu, live),
+            (3, true) => rows_impl::<3, 64, FMA>(layer, x, r, y, relu, live),
+            (_, true) => rows_impl::<4, 64, FMA>(layer, x, r, y, relu, live),
+            (1, false) => rows_impl::<1, 64, FMA>(layer, x, r, y, relu, live),
+            (2, false) => rows_impl::<2, 32, FMA>(layer, x, r, y, relu, live),
+            (3, false) => rows_impl::<3, 32, FMA>(layer, x, r, y, relu, live),
+            (_, false) => rows_impl::<4, 16, FMA>(layer, x, r, y, relu, live),
         };
         r += step;
     }
@@ -152,18 +170,14 @@ fn rows_impl<const R: usize, const C: usize, const FMA: bool>(
     r0: usize,
     y: &mut [f32],
     relu: bool,
+    live: &mut [u16],
 ) -> usize {
     let (n_in, n_out) = (layer.n_in, layer.n_out);
     let xs: [&[f32]; R] = core::array::from_fn(|j| &x[(r0 + j) * n_in..(r0 + j + 1) * n_in]);
     // Inputs that are zero in all R rows contribute nothing: padded observation slots and ReLU
     // zeros are skipped. The list is built without branches.
-    debug_assert!(
-        n_in <= MAX_IN,
-        "layer wider than the kernel's input capacity"
-    );
-    let mut live = [0u16; MAX_IN];
     let mut n_live = 0;
-    for i in 0..n_in.min(MAX_IN) {
+    for i in 0..n_in.min(live.len()) {
         live[n_live] = i as u16;
         // `|` rather than `any`: no short-circuit, so no branch to mispredict.
         n_live += usize::from(xs.iter().fold(false, |nz, r| nz | (r[i] != 0.0)));

@@ -253,6 +253,8 @@ struct Scratch {
     u: Vec<f32>,
     branch: Vec<f32>,
     /// For each CAV, the rows of its present vehicle / pedestrian tokens.
+    /// The kernel's live-input list.
+    live: Vec<u16>,
     veh_rows: [[u8; K_VEH]; MAX_CAVS],
     veh_len: [u8; MAX_CAVS],
     ped_rows: [[u8; P_PED]; MAX_CAVS],
@@ -351,6 +353,7 @@ impl Policy {
             kv_ped: vec![0.0; MAX_CAVS * P_PED * 2 * d],
             u: vec![0.0; MAX_CAVS * d],
             branch: vec![0.0; MAX_CAVS * width],
+            live: vec![0; width.max(OBS_DIM).max(d)],
             veh_rows: [[0; K_VEH]; MAX_CAVS],
             veh_len: [0; MAX_CAVS],
             ped_rows: [[0; P_PED]; MAX_CAVS],
@@ -465,6 +468,7 @@ impl Policy {
                 n,
                 &mut dst[..n * layer.n_out],
                 true,
+                &mut s.live,
             );
             in_a = Some(!in_a.unwrap_or(false));
         }
@@ -481,7 +485,14 @@ impl Policy {
             }
         }
         let z = if in_a == Some(true) { &s.a } else { &s.b };
-        k.dense(&self.head, &z[..n * width], n, &mut s.head[..n * 2], false);
+        k.dense(
+            &self.head,
+            &z[..n * width],
+            n,
+            &mut s.head[..n * 2],
+            false,
+            &mut s.live,
+        );
         let (lo, hi) = (self.header.action_low, self.header.action_high);
         for (i, (a, y)) in actions
             .iter_mut()
@@ -543,6 +554,7 @@ fn attention_branch(
         n,
         &mut s.q[..n * d],
         false,
+        &mut s.live,
     );
     k.dense(
         &att.kv_ego,
@@ -550,6 +562,7 @@ fn attention_branch(
         n,
         &mut s.kv_ego[..n * 2 * d],
         false,
+        &mut s.live,
     );
     if nv > 0 {
         k.dense(
@@ -558,6 +571,7 @@ fn attention_branch(
             nv,
             &mut s.kv_veh[..nv * 2 * d],
             false,
+            &mut s.live,
         );
     }
     if np > 0 {
@@ -567,6 +581,7 @@ fn attention_branch(
             np,
             &mut s.kv_ped[..np * 2 * d],
             false,
+            &mut s.live,
         );
     }
     let mut scores = [0.0f32; N_TOKENS];
@@ -592,7 +607,7 @@ fn attention_branch(
             let mut max = f32::NEG_INFINITY;
             for (t, sc) in scores.iter_mut().enumerate().take(tokens) {
                 let kh = &kv_row(t)[cols.clone()];
-                *sc = qh.iter().zip(kh).map(|(a, b)| a * b).sum();
+                *sc = dot(qh, kh);
                 max = max.max(*sc);
             }
             let mut sum = 0.0;
@@ -617,7 +632,28 @@ fn attention_branch(
         n,
         &mut s.branch[..n * width],
         false,
+        &mut s.live,
     );
+}
+
+/// A dot product with 8 independent partial sums, so it vectorises instead of waiting on one
+/// chain of dependent additions.
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (xa, xb) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += xa[l] * xb[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 /// The architecture of generated weights.
