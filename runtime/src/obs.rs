@@ -616,12 +616,12 @@ pub fn build(
     let (dx, dy) = (ego.x - c[0], ego.y - c[1]);
     let rel_h = wrap_angle(ego.heading - entry_h);
     // Objects beyond the covering circle cannot be inside: skip the polygon test for them.
-    let (r2, centre) = (map.radius() * map.radius(), map.centre());
+    let r2 = map.radius() * map.radius();
     let occupancy = objects
         .iter()
         .enumerate()
         .filter(|&(i, o)| {
-            let d2 = (o.x - centre[0]).powi(2) + (o.y - centre[1]).powi(2);
+            let d2 = (o.x - c[0]).powi(2) + (o.y - c[1]).powi(2);
             i != ego_i && d2 <= r2 && map.contains([o.x, o.y])
         })
         .count();
