@@ -26,7 +26,7 @@
 
 use std::collections::HashMap;
 
-use runtime::wire::ObjectClass;
+use runtime::wire::{BevFrame, ObjectClass};
 
 use crate::geom;
 use crate::map::{Map, Movement, Turn};
@@ -87,7 +87,15 @@ pub trait Controller {
     fn sensing(&self) -> Sensing;
     /// Forgets all state (a new episode on `map`).
     fn reset(&mut self, map: &Map);
+    /// The RSU's BEV frame of this step (called before [`Controller::act`] when
+    /// [`Controller::sensing`] is [`Sensing::Bev`]). Controllers that decide on the frame
+    /// itself — the runtime in-process, or over iceoryx2 in SIL — answer it here.
+    fn bev_frame(&mut self, _frame: &BevFrame) {}
+    /// The episode is over (the SIL link tells the RSU its CAVs are gone).
+    fn end_episode(&mut self) {}
     /// Commands `[acceleration, steering rate]` for the given CAVs, into `out` (same order).
+    /// A non-finite command means "no command this step" for an RSU controller: nothing is
+    /// sent, and the CAV keeps its newest command until its watchdog brakes.
     fn act(
         &mut self,
         t: f64,

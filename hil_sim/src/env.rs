@@ -192,7 +192,7 @@ impl Env {
             Some(Outcome::Collision)
         } else if w.cavs.iter().any(|c| c.off_road) {
             Some(Outcome::OffRoad)
-        } else if w.all_spawned() && w.cavs.iter().all(|c| c.exited_at.is_some()) {
+        } else if w.all_cavs_through() {
             Some(Outcome::Success)
         } else if w.t > self.horizon + 5.0
             || w.cavs.iter().any(|c| {

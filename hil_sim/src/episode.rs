@@ -251,6 +251,7 @@ pub fn run_inspect(
             .collect();
         if use_bev {
             bev.frame(&world, &live, &mut frame);
+            controller.bev_frame(&frame);
         }
         // Onboard views of every active CAV (the rule's input, and the occlusion statistics).
         let mut ids = Vec::new();
@@ -329,8 +330,10 @@ pub fn run_inspect(
             }
         } else {
             for &n in &active {
-                cmd_seq += 1;
-                downlink.send(step, (n, cmd_seq, cmds[n]));
+                if cmds[n].iter().all(|v| v.is_finite()) {
+                    cmd_seq += 1;
+                    downlink.send(step, (n, cmd_seq, cmds[n]));
+                }
             }
             downlink.receive(step, |(n, seq, c)| {
                 if let Some(Some(r)) = receivers.get_mut(n) {
@@ -350,7 +353,7 @@ pub fn run_inspect(
         if world.cavs.iter().any(|c| c.off_road) {
             break Outcome::OffRoad;
         }
-        let all_through = world.all_spawned() && world.cavs.iter().all(|c| c.exited_at.is_some());
+        let all_through = world.all_cavs_through();
         if all_through {
             break Outcome::Success;
         }
@@ -363,6 +366,7 @@ pub fn run_inspect(
             break Outcome::Timeout;
         }
     };
+    controller.end_episode();
     let collision = world.collision.map(|c| {
         let ka = world.kind_of(c.a).unwrap_or(AgentKind::Car);
         let kb = world.kind_of(c.b).unwrap_or(AgentKind::Car);

@@ -11,6 +11,8 @@
 //! - [`scenario`] (seeded episode schedules), [`controllers`] (`rule`, `rule-bev`, `aim`),
 //!   [`episode`] (the runner, outcomes and metrics), [`reward`] (the paper's terms), [`env`]
 //!   (the RL interface: reset / step over N environments with `runtime::obs` observations).
+//! - [`sil`]: the RSU runtime as a controller, in-process (`policy`) or as an `rsu serve`
+//!   process over iceoryx2 (software in the loop).
 //! - [`record`], [`render`] (SVG) and [`dataset`] (inD-format CSV).
 //!
 //! ```
@@ -35,6 +37,7 @@ pub mod render;
 pub mod reward;
 pub mod scenario;
 pub mod sensors;
+pub mod sil;
 pub mod stats;
 pub mod sumo;
 pub mod v2i;

@@ -502,6 +502,12 @@ impl World {
         self.vehicles.iter().find(|v| v.id == id)
     }
 
+    /// Whether every CAV of the episode has spawned and left the control zone (background
+    /// traffic still to come does not matter).
+    pub fn all_cavs_through(&self) -> bool {
+        !self.cavs.is_empty() && self.cavs.iter().all(|c| c.exited_at.is_some())
+    }
+
     /// Whether every scheduled spawn has happened.
     pub fn all_spawned(&self) -> bool {
         self.spawns.is_empty()

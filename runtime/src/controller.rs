@@ -2,8 +2,9 @@
 //!
 //! [`Controller::process`] validates the frame, builds each CAV's observation ([`crate::obs`]),
 //! runs the role policy of each CAV's role batched over the CAVs that share it
-//! ([`crate::policy`]), and fills the [`CommandFrame`]. It allocates nothing. The safety filter and
-//! the deadline monitor wrap around it in the RSU service (issue 4).
+//! ([`crate::policy`]), passes the commands through the safety filter ([`crate::safety`], on by
+//! default) and fills the [`CommandFrame`]. It allocates nothing. The deadline monitor wraps
+//! around it in the RSU service ([`crate::service`]).
 //!
 //! Bad input never stops the tick: a frame that fails validation gets the fallback command for
 //! every CAV it reports, a CAV whose own report is bad gets it alone (both flagged
@@ -14,6 +15,7 @@ use weights::Role;
 use crate::geometry::JunctionGeometry;
 use crate::obs::{self, ObsError, Observation};
 use crate::policy::{Action, Policy, PolicyError};
+use crate::safety::{SafetyConfig, SafetyError, SafetyFilter, SafetyOutcome};
 use crate::wire::{flags, BevFrame, CavCommand, CommandFrame, MAX_CAVS};
 
 /// The fallback acceleration: a comfortable deceleration, m/s². The steering rate is held at 0.
@@ -32,6 +34,8 @@ pub struct TickSummary {
     pub cav_error: Option<ObsError>,
     /// A policy error, if a role's network failed (its CAVs got the fallback).
     pub policy_error: Option<PolicyError>,
+    /// What the safety filter did.
+    pub safety: SafetyOutcome,
 }
 
 /// The decision core: the junction's geometry and one policy per role, with every buffer it needs.
@@ -41,10 +45,12 @@ pub struct Controller<G: JunctionGeometry> {
     obs: [[Observation; MAX_CAVS]; 3],
     members: [[u8; MAX_CAVS]; 3],
     actions: [Action; MAX_CAVS],
+    safety: SafetyFilter,
 }
 
 impl<G: JunctionGeometry> Controller<G> {
-    /// A controller for a junction, with the left, straight and right policies in that order.
+    /// A controller for a junction, with the left, straight and right policies in that order,
+    /// and the safety filter on with its default settings.
     pub fn new(map: G, policies: [Policy; 3]) -> Result<Self, PolicyError> {
         for (p, role) in policies.iter().zip(Role::ALL) {
             if p.role() != role {
@@ -60,7 +66,20 @@ impl<G: JunctionGeometry> Controller<G> {
             obs: [[Observation::ZERO; MAX_CAVS]; 3],
             members: [[0; MAX_CAVS]; 3],
             actions: [Action::default(); MAX_CAVS],
+            safety: SafetyFilter::new(SafetyConfig::default())
+                .expect("the default safety settings are valid"),
         })
+    }
+
+    /// The same controller with other safety filter settings (`enabled: false` switches it off).
+    pub fn with_safety(mut self, cfg: SafetyConfig) -> Result<Self, SafetyError> {
+        self.safety = SafetyFilter::new(cfg)?;
+        Ok(self)
+    }
+
+    /// The safety filter's settings.
+    pub fn safety(&self) -> &SafetyConfig {
+        self.safety.config()
     }
 
     /// The junction geometry.
@@ -138,6 +157,7 @@ impl<G: JunctionGeometry> Controller<G> {
                 }
             }
         }
+        summary.safety = self.safety.apply(frame, out);
         summary
     }
 }
@@ -158,10 +178,17 @@ mod tests {
     use crate::policy::{random_weights, Architecture};
     use crate::synthetic;
 
+    /// Safety filter off, so commands are exactly the policies' outputs.
     fn controller() -> Controller<crate::geometry::RouteMap> {
         let arch = Architecture::default();
         let p = Role::ALL.map(|r| Policy::new(&random_weights(r, 1, &arch)).unwrap());
-        Controller::new(synthetic::cross_map(), p).unwrap()
+        Controller::new(synthetic::cross_map(), p)
+            .unwrap()
+            .with_safety(SafetyConfig {
+                enabled: false,
+                ..SafetyConfig::default()
+            })
+            .unwrap()
     }
 
     #[test]

@@ -6,7 +6,12 @@
 //! - [`geometry`]: the junction geometry the builder needs ([`geometry::JunctionGeometry`]).
 //! - [`policy`]: the allocation-free role policy forward pass (MLP + masked multi-head
 //!   self-attention + tanh head) and its f64 reference.
-//! - [`controller`]: one tick, frame → observations → role policies → commands.
+//! - [`controller`]: one tick, frame → observations → role policies → safety filter → commands.
+//! - [`safety`]: the safety filter (constant-velocity prediction, brake when it still helps).
+//! - [`deadline`]: the deadline monitor (deadlines, sequence checks, stale input) on a [`deadline::Clock`].
+//! - [`service`]: the RSU service `rsu serve` (iceoryx2 I/O, RT and telemetry threads) and its
+//!   client; [`telemetry`] its histograms and counters; [`os`] memory locking, RT priority,
+//!   signals; [`mapfile`] the junction map file it reads.
 //! - [`alloc_count`], [`rng`], [`synthetic`]: a counting allocator, the project's seeded RNG, and
 //!   synthetic scenes for tests and benchmarks.
 //!
@@ -33,9 +38,15 @@
 
 pub mod alloc_count;
 pub mod controller;
+pub mod deadline;
 pub mod geometry;
+pub mod mapfile;
 pub mod obs;
+pub mod os;
 pub mod policy;
 pub mod rng;
+pub mod safety;
+pub mod service;
 pub mod synthetic;
+pub mod telemetry;
 pub mod wire;

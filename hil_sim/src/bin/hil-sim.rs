@@ -16,8 +16,9 @@ use hil_sim::{controllers, map, stats};
     about = "The intersection plant: episodes, rendering, inD-format recordings"
 )]
 struct Cli {
+    /// Without a command: the SIL demo (`hil-sim demo`).
     #[command(subcommand)]
-    cmd: Cmd,
+    cmd: Option<Cmd>,
 }
 
 #[derive(Subcommand)]
@@ -28,6 +29,88 @@ enum Cmd {
     Render(RenderArgs),
     /// Writes human-driven traffic (no CAVs) as an inD-format recording (25 Hz CSV).
     Dataset(DatasetArgs),
+    /// Software in the loop: episodes whose CAVs are driven by an `rsu serve` process over
+    /// iceoryx2 (started here, or a running one with --connect).
+    Sil(SilArgs),
+    /// Writes the junction map file `rsu serve --map` reads.
+    ExportMap(ExportMapArgs),
+    /// A short SIL demo on the shipped weights (what `cargo run --release` runs).
+    Demo(DemoArgs),
+}
+
+#[derive(Args)]
+struct SilArgs {
+    #[command(flatten)]
+    common: Common,
+    /// Weight directory for the rsu serve started here (not needed with --connect).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// CAVs per episode (1–8).
+    #[arg(long, default_value_t = 1)]
+    cavs: usize,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 20)]
+    episodes: u64,
+    /// Seed of the first episode; episode i uses seed + i.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    #[command(flatten)]
+    link: LinkArgs,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Clone)]
+struct LinkArgs {
+    /// Wait for each answer (the default): runs go as fast as the runtime answers.
+    #[arg(long, conflicts_with = "realtime")]
+    lockstep: bool,
+    /// Run on the wall clock at one frame per period.
+    #[arg(long)]
+    realtime: bool,
+    /// Use a running `rsu serve` instead of starting one.
+    #[arg(long)]
+    connect: bool,
+    /// Service-name prefix (default: `rsu` with --connect, a private one otherwise).
+    #[arg(long)]
+    service: Option<String>,
+    /// Passed on to rsu serve: sleep this long in every 10th tick, ms.
+    #[arg(long, default_value_t = 0)]
+    inject_delay_ms: u32,
+    /// Frame period, ms (passed on to rsu serve). With --realtime below 100, the run is paced
+    /// faster than real time.
+    #[arg(long, default_value_t = 100.0)]
+    period_ms: f64,
+    /// Passed on to rsu serve: deadline after a frame's arrival, ms (at most the period).
+    #[arg(long, default_value_t = 50.0)]
+    budget_ms: f64,
+    /// Passed on to rsu serve: switch its safety filter off.
+    #[arg(long)]
+    no_safety: bool,
+    /// The rsu binary (default: $RSU_BIN, else next to hil-sim).
+    #[arg(long)]
+    rsu: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct ExportMapArgs {
+    /// cross4 | skew | PATH.net.xml:JUNCTION_ID
+    #[arg(long, default_value = "cross4")]
+    map: String,
+    /// Output JSON file.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// Episodes per CAV count (1, 2 and 3 CAVs).
+    #[arg(long, default_value_t = 4)]
+    episodes: u64,
+    /// Run on the wall clock at 10 Hz instead of lockstep.
+    #[arg(long)]
+    realtime: bool,
 }
 
 #[derive(Args)]
@@ -86,9 +169,15 @@ struct EpisodesArgs {
     /// Episodes to run.
     #[arg(long, default_value_t = 100)]
     episodes: u64,
-    /// rule | rule-bev | aim
+    /// rule | rule-bev | aim | policy (the runtime in-process; needs --weights)
     #[arg(long, default_value = "rule")]
     controller: String,
+    /// Weight directory for --controller policy.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Switch the policy's safety filter off.
+    #[arg(long)]
+    no_safety: bool,
     /// Seed of the first episode; episode i uses seed + i.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -114,19 +203,51 @@ fn episodes(a: &EpisodesArgs) -> anyhow::Result<()> {
         anyhow::bail!("--episodes must be at least 1");
     }
     let setup = setup(&a.common)?;
-    let mut ctl = controllers::by_name(&a.controller).ok_or_else(|| {
-        anyhow::anyhow!(
-            "unknown controller '{}': expected one of {}",
-            a.controller,
-            controllers::NAMES.join(", ")
-        )
-    })?;
+    let mut ctl: Box<dyn controllers::Controller> = if a.controller == "policy" {
+        let dir = a.weights.as_ref().ok_or_else(|| {
+            anyhow::anyhow!("--controller policy needs --weights DIR (left/straight/right.rsuw)")
+        })?;
+        Box::new(hil_sim::sil::InProcess::load(
+            &setup.map,
+            dir,
+            !a.no_safety,
+        )?)
+    } else {
+        controller(&a.controller)?
+    };
+    let start = Instant::now();
+    let results = run_episodes(&setup, ctl.as_mut(), a.cavs, a.episodes, a.seed);
+    let summary = summary(
+        &setup,
+        &a.controller,
+        a.cavs,
+        a.seed,
+        &results,
+        start.elapsed().as_secs_f64(),
+    );
+    let mut out = std::io::stdout().lock();
+    if a.json {
+        writeln!(out, "{summary}")?;
+    } else {
+        writeln!(out, "{}", serde_json::to_string_pretty(&summary)?)?;
+    }
+    Ok(())
+}
+
+/// Runs episodes `seed .. seed + episodes` with a progress bar on stderr (after 2 s).
+fn run_episodes(
+    setup: &Setup,
+    ctl: &mut dyn controllers::Controller,
+    cavs: usize,
+    episodes: u64,
+    seed: u64,
+) -> Vec<episode::EpisodeResult> {
     let start = Instant::now();
     let mut last_print = start;
     let tty = std::io::stderr().is_terminal();
-    let mut results = Vec::with_capacity(a.episodes as usize);
-    for i in 0..a.episodes {
-        let (r, _) = episode::run(&setup, ctl.as_mut(), a.cavs, a.seed.wrapping_add(i), false);
+    let mut results = Vec::with_capacity(episodes as usize);
+    for i in 0..episodes {
+        let (r, _) = episode::run(setup, ctl, cavs, seed.wrapping_add(i), false);
         results.push(r);
         let now = Instant::now();
         if now.duration_since(start).as_secs_f64() > 2.0
@@ -135,12 +256,12 @@ fn episodes(a: &EpisodesArgs) -> anyhow::Result<()> {
             last_print = now;
             let done = i + 1;
             let width = 30;
-            let filled = (done * width / a.episodes) as usize;
+            let filled = (done * width / episodes) as usize;
             let bar = format!(
                 "[{}{}] {done}/{} episodes, {:.0} s",
                 "=".repeat(filled),
                 " ".repeat(width as usize - filled),
-                a.episodes,
+                episodes,
                 now.duration_since(start).as_secs_f64()
             );
             if tty {
@@ -153,7 +274,18 @@ fn episodes(a: &EpisodesArgs) -> anyhow::Result<()> {
     if tty && start.elapsed().as_secs_f64() > 2.0 {
         eprintln!();
     }
-    let wall = start.elapsed().as_secs_f64();
+    results
+}
+
+/// The episode summary every command prints (keys documented in the README).
+fn summary(
+    setup: &Setup,
+    controller: &str,
+    cavs: usize,
+    seed: u64,
+    results: &[episode::EpisodeResult],
+    wall: f64,
+) -> serde_json::Value {
     let n = results.len() as u64;
     let count = |o: Outcome| results.iter().filter(|r| r.outcome == o).count() as u64;
     let (collisions, timeouts, off_road) = (
@@ -199,11 +331,11 @@ fn episodes(a: &EpisodesArgs) -> anyhow::Result<()> {
             serde_json::Value::Null
         }
     };
-    let summary = serde_json::json!({
+    serde_json::json!({
         "map": setup.map.name,
-        "controller": a.controller,
-        "cavs": a.cavs,
-        "seed": a.seed,
+        "controller": controller,
+        "cavs": cavs,
+        "seed": seed,
         "episodes": n,
         "failures": failures,
         "collisions": collisions,
@@ -225,20 +357,13 @@ fn episodes(a: &EpisodesArgs) -> anyhow::Result<()> {
         "vehicle_steps": vsteps,
         "wall_s": wall,
         "vehicle_steps_per_s": vsteps as f64 / wall.max(1e-9),
-    });
-    let mut out = std::io::stdout().lock();
-    if a.json {
-        writeln!(out, "{summary}")?;
-    } else {
-        writeln!(out, "{}", serde_json::to_string_pretty(&summary)?)?;
-    }
-    Ok(())
+    })
 }
 
 fn controller(name: &str) -> anyhow::Result<Box<dyn controllers::Controller>> {
     controllers::by_name(name).ok_or_else(|| {
         anyhow::anyhow!(
-            "unknown controller '{name}': expected one of {}",
+            "unknown controller '{name}': expected one of {}, policy",
             controllers::NAMES.join(", ")
         )
     })
@@ -321,6 +446,310 @@ fn dataset(a: &DatasetArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn map_file(m: &hil_sim::map::Map) -> anyhow::Result<runtime::mapfile::MapFile> {
+    Ok(runtime::mapfile::MapFile::of(
+        &m.route_map()?,
+        m.id,
+        &m.name,
+        m.approaches.len() as u32,
+    ))
+}
+
+fn export_map(a: &ExportMapArgs) -> anyhow::Result<()> {
+    let m = map::load(&a.map)?;
+    std::fs::write(&a.out, map_file(&m)?.to_json())
+        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", a.out.display()))?;
+    eprintln!("{}: map {} (id {})", a.out.display(), m.name, m.id);
+    Ok(())
+}
+
+/// A SIL session: the link, and the rsu serve it started (if it did).
+struct Session {
+    link: hil_sim::sil::SilLink,
+    child: Option<hil_sim::sil::SpawnedRsu>,
+    _dir: Option<TempDir>,
+}
+
+/// A directory removed on drop.
+struct TempDir(PathBuf);
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn open_session(
+    setup: &Setup,
+    weights: Option<&std::path::Path>,
+    l: &LinkArgs,
+) -> anyhow::Result<Session> {
+    use hil_sim::sil::{SilLink, SilOptions, SpawnedRsu};
+    use runtime::telemetry::Mode;
+    if !(l.period_ms.is_finite() && l.period_ms >= 1.0 && l.period_ms <= 10_000.0) {
+        anyhow::bail!("--period-ms {} out of range: 1 to 10000", l.period_ms);
+    }
+    if !(l.budget_ms.is_finite() && l.budget_ms > 0.0 && l.budget_ms <= l.period_ms) {
+        anyhow::bail!(
+            "--budget-ms {} out of range: more than 0, at most the period ({} ms)",
+            l.budget_ms,
+            l.period_ms
+        );
+    }
+    let mode = if l.realtime {
+        Mode::Realtime
+    } else {
+        Mode::Lockstep
+    };
+    let period = std::time::Duration::from_secs_f64(l.period_ms / 1e3);
+    let (prefix, child, dir) = if l.connect {
+        (
+            l.service
+                .clone()
+                .unwrap_or_else(|| runtime::service::DEFAULT_PREFIX.into()),
+            None,
+            None,
+        )
+    } else {
+        let weights = weights.ok_or_else(|| {
+            anyhow::anyhow!("--weights DIR is needed to start rsu serve (or use --connect)")
+        })?;
+        let prefix = l
+            .service
+            .clone()
+            .unwrap_or_else(|| format!("rsu-sil-{}", std::process::id()));
+        let dir =
+            TempDir(std::env::temp_dir().join(format!("hil-sim-{}", prefix.replace('/', "_"))));
+        std::fs::create_dir_all(&dir.0)?;
+        let map_path = dir.0.join("map.json");
+        std::fs::write(&map_path, map_file(&setup.map)?.to_json())?;
+        let rsu = hil_sim::sil::find_rsu(l.rsu.as_deref())?;
+        let mut args: Vec<String> = vec![
+            "--weights".into(),
+            weights.display().to_string(),
+            "--map".into(),
+            map_path.display().to_string(),
+            "--service".into(),
+            prefix.clone(),
+            if l.realtime {
+                "--realtime"
+            } else {
+                "--lockstep"
+            }
+            .into(),
+            "--period-ms".into(),
+            l.period_ms.to_string(),
+            "--budget-ms".into(),
+            l.budget_ms.to_string(),
+            "--inject-delay-ms".into(),
+            l.inject_delay_ms.to_string(),
+        ];
+        if l.no_safety {
+            args.push("--no-safety".into());
+        }
+        (prefix, Some(SpawnedRsu::start(&rsu, &args)?), Some(dir))
+    };
+    let answer_timeout = match mode {
+        Mode::Lockstep => period * 3 / 2,
+        Mode::Realtime => {
+            std::time::Duration::from_secs_f64((l.budget_ms + 10.0).min(0.95 * l.period_ms) / 1e3)
+        }
+    };
+    let link = SilLink::connect(
+        SilOptions {
+            prefix,
+            mode,
+            period,
+            answer_timeout,
+        },
+        std::time::Duration::from_secs(30),
+    )?;
+    Ok(Session {
+        link,
+        child,
+        _dir: dir,
+    })
+}
+
+/// The SIL keys: the client's view, and the runtime's telemetry over this run.
+fn sil_report(session: Session) -> anyhow::Result<serde_json::Value> {
+    let Session {
+        mut link,
+        child,
+        _dir,
+    } = session;
+    let tel = link.telemetry(std::time::Duration::from_secs(3));
+    let final_line = match child {
+        Some(c) => Some(c.stop()?),
+        None => None,
+    };
+    let rt = |f: fn(&runtime::telemetry::Telemetry) -> serde_json::Value| {
+        tel.as_ref().map_or(serde_json::Value::Null, f)
+    };
+    Ok(serde_json::json!({
+        "ticks": rt(|t| t.counters.ticks.into()),
+        "deadline_misses": rt(|t| t.counters.deadline_misses.into()),
+        "fallbacks": rt(|t| t.counters.fallbacks.into()),
+        "stale_frames": rt(|t| t.counters.stale_frames.into()),
+        "rt_allocations": rt(|t| t.counters.rt_allocations.into()),
+        "safety_overrides": rt(|t| t.counters.safety_overrides.into()),
+        "tick_us": rt(|t| serde_json::json!(t.tick.summary())),
+        "round_trip_us": serde_json::json!(link.stats.round_trip.summary()),
+        "sil": serde_json::json!(link.stats),
+        "rsu": rt(|t| serde_json::json!(t.to_json())),
+        "rsu_final": final_line.unwrap_or(serde_json::Value::Null),
+    }))
+}
+
+fn sil(a: &SilArgs) -> anyhow::Result<()> {
+    if !(1..=8).contains(&a.cavs) {
+        anyhow::bail!("--cavs {} out of range: 1 to 8 CAVs", a.cavs);
+    }
+    if a.episodes == 0 {
+        anyhow::bail!("--episodes must be at least 1");
+    }
+    let setup = setup(&a.common)?;
+    let mut session = open_session(&setup, a.weights.as_deref(), &a.link)?;
+    let start = Instant::now();
+    let results = run_episodes(&setup, &mut session.link, a.cavs, a.episodes, a.seed);
+    let mut s = summary(
+        &setup,
+        "sil",
+        a.cavs,
+        a.seed,
+        &results,
+        start.elapsed().as_secs_f64(),
+    );
+    let extra = sil_report(session)?;
+    if let (Some(o), serde_json::Value::Object(e)) = (s.as_object_mut(), extra) {
+        o.extend(e);
+    }
+    let mut out = std::io::stdout().lock();
+    if a.json {
+        writeln!(out, "{s}")?;
+    } else {
+        writeln!(out, "{}", serde_json::to_string_pretty(&s)?)?;
+    }
+    Ok(())
+}
+
+/// The shipped weights, or seeded random ones (said so) until trained ones exist.
+fn demo_weights() -> anyhow::Result<(PathBuf, bool)> {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let shipped = root.join("weights").join("default");
+    if ["left", "straight", "right"]
+        .iter()
+        .all(|r| shipped.join(format!("{r}.rsuw")).is_file())
+    {
+        return Ok((shipped, true));
+    }
+    let dir = root.join("target").join("demo-weights");
+    std::fs::create_dir_all(&dir)?;
+    let arch = runtime::policy::Architecture::default();
+    for role in weights::Role::ALL {
+        let f = runtime::policy::random_weights(role, 1, &arch);
+        std::fs::write(dir.join(format!("{}.rsuw", role.name())), f.to_bytes()?)?;
+    }
+    Ok((dir, false))
+}
+
+/// The rsu binary for the demo; under `cargo run`, builds it first (same profile).
+fn demo_rsu() -> anyhow::Result<PathBuf> {
+    if let Some(cargo) = std::env::var_os("CARGO") {
+        let release = !cfg!(debug_assertions);
+        let mut c = std::process::Command::new(cargo);
+        c.args(["build", "-p", "runtime", "--bin", "rsu"]);
+        if release {
+            c.arg("--release");
+        }
+        eprintln!(
+            "demo: building the rsu binary (cargo build{} -p runtime --bin rsu)",
+            if release { " --release" } else { "" }
+        );
+        let st = c.status()?;
+        if !st.success() {
+            anyhow::bail!("cargo build -p runtime --bin rsu failed ({st})");
+        }
+    }
+    hil_sim::sil::find_rsu(None)
+}
+
+fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
+    let (weights, trained) = demo_weights()?;
+    if trained {
+        eprintln!("demo: shipped policy {}", weights.display());
+    } else {
+        eprintln!(
+            "demo: note: weights/default/ has no trained policy yet (issue 6); using seeded random \
+             weights ({}), so expect the CAVs to drive badly — this shows the plumbing, not the policy",
+            weights.display()
+        );
+    }
+    let rsu = demo_rsu()?;
+    let setup = Setup::new(map::load("cross4")?, SimConfig::default());
+    let link = LinkArgs {
+        lockstep: !a.realtime,
+        realtime: a.realtime,
+        connect: false,
+        service: None,
+        inject_delay_ms: 0,
+        period_ms: 100.0,
+        budget_ms: 50.0,
+        no_safety: false,
+        rsu: Some(rsu),
+    };
+    eprintln!(
+        "demo: SIL on cross4 — hil-sim publishes a BEV frame per 100 ms of simulated time, rsu serve answers over iceoryx2 ({})",
+        if a.realtime { "realtime, 10 Hz wall clock" } else { "lockstep" }
+    );
+    let mut session = open_session(&setup, Some(&weights), &link)?;
+    let start = Instant::now();
+    let mut rows = Vec::new();
+    for cavs in 1..=3usize {
+        eprintln!("demo: {} episodes with {cavs} CAV(s) …", a.episodes);
+        let results = run_episodes(&setup, &mut session.link, cavs, a.episodes, 1);
+        rows.push((cavs, summary(&setup, "sil", cavs, 1, &results, 0.0)));
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let r = sil_report(session)?;
+    let mut out = std::io::stdout().lock();
+    writeln!(
+        out,
+        "\nSIL demo on cross4, {} policy, {wall:.1} s",
+        if trained {
+            "shipped"
+        } else {
+            "RANDOM (untrained)"
+        }
+    )?;
+    writeln!(
+        out,
+        "{:>5} {:>9} {:>8} {:>11} {:>9} {:>9} {:>16}",
+        "CAVs", "episodes", "success", "collisions", "timeouts", "off-road", "mean travel (s)"
+    )?;
+    for (cavs, s) in &rows {
+        let n = s["episodes"].as_u64().unwrap_or(0);
+        let f = s["failures"].as_u64().unwrap_or(0);
+        let tt = s["mean_travel_time_s"]
+            .as_f64()
+            .map_or("-".to_string(), |v| format!("{v:.2}"));
+        writeln!(
+            out,
+            "{cavs:>5} {n:>9} {:>8} {:>11} {:>9} {:>9} {tt:>16}",
+            n - f,
+            s["collisions"],
+            s["timeouts"],
+            s["off_road"]
+        )?;
+    }
+    let us = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.0} µs"));
+    writeln!(out, "runtime: {} ticks, tick p50 {} / p99 {}, round trip p50 {} / p99 {}, {} deadline misses, {} safety overrides, {} RT allocations",
+        r["ticks"], us(&r["tick_us"]["p50_us"]), us(&r["tick_us"]["p99_us"]),
+        us(&r["round_trip_us"]["p50_us"]), us(&r["round_trip_us"]["p99_us"]),
+        r["deadline_misses"], r["safety_overrides"], r["rt_allocations"])?;
+    Ok(())
+}
+
 fn median(xs: &[f64]) -> f64 {
     if xs.is_empty() {
         return f64::NAN;
@@ -332,10 +761,17 @@ fn median(xs: &[f64]) -> f64 {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let r = match &cli.cmd {
+    let demo = Cmd::Demo(DemoArgs {
+        episodes: 4,
+        realtime: false,
+    });
+    let r = match cli.cmd.as_ref().unwrap_or(&demo) {
         Cmd::Episodes(a) => episodes(a),
         Cmd::Render(a) => render(a),
         Cmd::Dataset(a) => dataset(a),
+        Cmd::Sil(a) => sil(a),
+        Cmd::ExportMap(a) => export_map(a),
+        Cmd::Demo(a) => demo_run(a),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,

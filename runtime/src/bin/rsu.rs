@@ -6,6 +6,8 @@
 //!   frame and counts allocations.
 //! - `rsu forward --weights FILE --obs IN --out OUT`: runs one policy on raw observations (for the
 //!   cross-check against other runtimes in `benches/peers/`).
+//! - `rsu serve --weights DIR --map FILE [--lockstep | --realtime]`: the RSU service over
+//!   iceoryx2 (see `runtime::service`); final telemetry as JSON on stdout at SIGINT/SIGTERM.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -81,6 +83,52 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         batch: usize,
     },
+    /// The RSU service: BEV frames in over iceoryx2, commands out, deadline-monitored. Runs until
+    /// SIGINT or SIGTERM, then prints the telemetry as JSON on stdout (SIGUSR1: a JSON line now).
+    Serve(ServeArgs),
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// Directory with left.rsuw, straight.rsuw and right.rsuw.
+    #[arg(long)]
+    weights: PathBuf,
+    /// The junction map file (`hil-sim export-map` writes one; format in runtime::mapfile).
+    #[arg(long)]
+    map: PathBuf,
+    /// The client waits for each answer (the default).
+    #[arg(long, conflicts_with = "realtime")]
+    lockstep: bool,
+    /// The client sends a frame every period on the wall clock.
+    #[arg(long)]
+    realtime: bool,
+    /// Frame period, ms.
+    #[arg(long, default_value_t = 100.0)]
+    period_ms: f64,
+    /// Deadline after a frame's arrival, ms (at most the period).
+    #[arg(long, default_value_t = 50.0)]
+    budget_ms: f64,
+    /// Sleep this long in every 10th tick (fault tests), ms.
+    #[arg(long, default_value_t = 0)]
+    inject_delay_ms: u32,
+    /// Service-name prefix (services P/bev, P/cmd, P/telemetry, …).
+    #[arg(long, default_value = runtime::service::DEFAULT_PREFIX)]
+    service: String,
+    /// Rewrite this file with the telemetry JSON every second.
+    #[arg(long)]
+    stats_file: Option<PathBuf>,
+    /// Switch the safety filter off (to evaluate the bare policy).
+    #[arg(long)]
+    no_safety: bool,
+    /// SCHED_FIFO priority of the RT thread (0: do not ask).
+    #[arg(long, default_value_t = 80)]
+    rt_priority: i32,
+    /// CPU for the RT thread (default: the last one).
+    #[arg(long)]
+    rt_cpu: Option<usize>,
+    /// Do not lock memory.
+    #[arg(long)]
+    no_mlock: bool,
 }
 
 fn main() -> ExitCode {
@@ -102,6 +150,7 @@ fn main() -> ExitCode {
             time_iters,
             batch,
         } => forward(&weights, &obs, &out, time_iters, batch),
+        Command::Serve(args) => serve(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -489,5 +538,66 @@ fn forward(
             serde_json::to_string(&report).map_err(|e| e.to_string())?
         );
     }
+    Ok(())
+}
+
+fn serve(a: &ServeArgs) -> Result<(), String> {
+    use runtime::mapfile::MapFile;
+    use runtime::safety::SafetyConfig;
+    use runtime::service::{self, ServeConfig};
+    use runtime::telemetry::Mode;
+
+    let text = std::fs::read_to_string(&a.map).map_err(|e| format!("{}: {e}", a.map.display()))?;
+    let file = MapFile::parse(&text).map_err(|e| format!("{}: {e}", a.map.display()))?;
+    let map = file.route_map().map_err(|e| e.to_string())?;
+    let policies =
+        policy::load_dir(&a.weights).map_err(|e| format!("{}: {e}", a.weights.display()))?;
+    let ms = |v: f64, name: &str| -> Result<u64, String> {
+        if v.is_finite() && v > 0.0 && v <= 10_000.0 {
+            Ok((v * 1e6).round() as u64)
+        } else {
+            Err(format!("--{name} must be in (0, 10000] ms, got {v}"))
+        }
+    };
+    let controller = Controller::new(map, policies)
+        .map_err(|e| e.to_string())?
+        .with_safety(SafetyConfig {
+            enabled: !a.no_safety,
+            ..SafetyConfig::default()
+        })
+        .map_err(|e| e.to_string())?;
+    let cfg = ServeConfig {
+        prefix: a.service.clone(),
+        mode: if a.realtime {
+            Mode::Realtime
+        } else {
+            Mode::Lockstep
+        },
+        period_ns: ms(a.period_ms, "period-ms")?,
+        budget_ns: ms(a.budget_ms, "budget-ms")?,
+        inject_delay_ms: a.inject_delay_ms,
+        stats_file: a.stats_file.clone(),
+        map_id: file.map_id,
+        rt_priority: a.rt_priority,
+        rt_cpu: a.rt_cpu,
+        lock_memory: !a.no_mlock,
+    };
+    eprintln!(
+        "rsu: serving {} (map id {}) on {p}/bev -> {p}/cmd, {:?}, period {} ms, budget {} ms, safety filter {}{}",
+        file.name,
+        file.map_id,
+        cfg.mode,
+        a.period_ms,
+        a.budget_ms,
+        if a.no_safety { "off" } else { "on" },
+        if a.inject_delay_ms > 0 {
+            format!(", injected delay {} ms every {} ticks", a.inject_delay_ms, service::INJECT_EVERY)
+        } else {
+            String::new()
+        },
+        p = cfg.prefix,
+    );
+    let t = service::serve(&cfg, controller).map_err(|e| e.to_string())?;
+    println!("{}", service::json_line(&t));
     Ok(())
 }

@@ -733,5 +733,33 @@ pub fn random_weights(role: Role, seed: u64, arch: &Architecture) -> WeightFile 
     file
 }
 
+/// Weights whose policy ignores its input and always commands `accel` (m/s²) and `steer_rate`
+/// (rad/s), within the limits: every weight zero, the head's bias set so the squashed output is
+/// that action. A predictable stand-in policy for fault tests (a CAV on a straight route keeps
+/// its lane and speed); `None` if the action is not strictly inside the limits.
+pub fn constant_weights(
+    role: Role,
+    arch: &Architecture,
+    accel: f32,
+    steer_rate: f32,
+) -> Option<WeightFile> {
+    let (lo, hi) = (arch.action_low, arch.action_high);
+    let mut bias = [0.0f32; 2];
+    for (i, a) in [accel, steer_rate].into_iter().enumerate() {
+        let t = (a - lo[i]) / (hi[i] - lo[i]) * 2.0 - 1.0;
+        if !(t.is_finite() && t.abs() < 1.0) {
+            return None;
+        }
+        bias[i] = t.atanh();
+    }
+    let mut file = WeightFile::zeros(arch.header(role));
+    let head = file
+        .tensors
+        .iter_mut()
+        .find(|t| t.name.as_str() == "head.bias")?;
+    head.data.copy_from_slice(&bias);
+    Some(file)
+}
+
 #[cfg(test)]
 mod tests;

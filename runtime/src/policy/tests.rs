@@ -263,3 +263,28 @@ fn random_weights_are_seeded() {
         random_weights(Role::Right, 1, &Architecture::default()).tensors[0].data
     );
 }
+
+#[test]
+fn constant_weights_give_their_action_whatever_the_input() {
+    let arch = Architecture::default();
+    let file = constant_weights(Role::Straight, &arch, 0.0, 0.0).unwrap();
+    let mut p = Policy::new(&file).unwrap();
+    let mut rng = Rng::new(5);
+    let obs: Vec<Observation> = (0..4).map(|i| random_obs(&mut rng, i * 2, i)).collect();
+    let mut a = [Action::default(); 4];
+    p.forward(&obs, &mut a).unwrap();
+    for x in a {
+        assert!(x.accel.abs() < 1e-5 && x.steer_rate.abs() < 1e-6, "{x:?}");
+    }
+    let f = constant_weights(Role::Left, &arch, -1.5, 0.2).unwrap();
+    Policy::new(&f)
+        .unwrap()
+        .forward(&obs[..1], &mut a[..1])
+        .unwrap();
+    assert!((a[0].accel + 1.5).abs() < 1e-5 && (a[0].steer_rate - 0.2).abs() < 1e-5);
+    assert!(
+        constant_weights(Role::Left, &arch, 3.0, 0.0).is_none(),
+        "at the limit"
+    );
+    assert!(constant_weights(Role::Left, &arch, f32::NAN, 0.0).is_none());
+}

@@ -1,0 +1,158 @@
+//! What the service asks of the operating system: locked memory, a pinned real-time thread, and
+//! signals. Each request returns an error text when it is not permitted; the service prints it as
+//! a one-line warning and carries on (an RSU that runs without real-time priority still runs).
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+static STOP: AtomicBool = AtomicBool::new(false);
+static DUMP: AtomicBool = AtomicBool::new(false);
+
+fn last_os_error() -> String {
+    std::io::Error::last_os_error().to_string()
+}
+
+/// Locks the process's current and future pages in memory (no page faults on the hot path).
+pub fn lock_memory() -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: mlockall takes flags only and has no memory-safety preconditions.
+        let r = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+        if r == 0 {
+            Ok(())
+        } else {
+            Err(format!("mlockall: {}", last_os_error()))
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        Err("memory locking is implemented for Linux only".into())
+    }
+}
+
+/// The number of CPUs this process may run on.
+pub fn cpu_count() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Pins the calling thread to CPU `cpu`.
+pub fn pin_current_thread(cpu: usize) -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: `set` is a plain bit set initialised by CPU_ZERO before use; pid 0 is the
+        // calling thread, and the size passed is the set's own size.
+        let r = unsafe {
+            let mut set: libc::cpu_set_t = core::mem::zeroed();
+            libc::CPU_ZERO(&mut set);
+            libc::CPU_SET(cpu, &mut set);
+            libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set)
+        };
+        if r == 0 {
+            Ok(())
+        } else {
+            Err(format!("sched_setaffinity(cpu {cpu}): {}", last_os_error()))
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = cpu;
+        Err("thread pinning is implemented for Linux only".into())
+    }
+}
+
+/// Gives the calling thread real-time FIFO priority `priority` (1–99).
+pub fn set_realtime_priority(priority: i32) -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param {
+            sched_priority: priority,
+        };
+        // SAFETY: `param` is a valid sched_param that outlives the call; pthread_self is always
+        // a valid thread handle for the calling thread.
+        let r =
+            unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+        if r == 0 {
+            Ok(())
+        } else {
+            Err(format!(
+                "SCHED_FIFO priority {priority}: {}",
+                std::io::Error::from_raw_os_error(r)
+            ))
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = priority;
+        Err("real-time priority is implemented for Linux only".into())
+    }
+}
+
+#[cfg(unix)]
+extern "C" fn on_signal(sig: libc::c_int) {
+    // Only atomic stores: async-signal-safe.
+    if sig == libc::SIGUSR1 {
+        DUMP.store(true, Ordering::SeqCst);
+    } else {
+        STOP.store(true, Ordering::SeqCst);
+    }
+}
+
+/// Installs handlers: SIGINT and SIGTERM request a stop ([`stop_requested`]), SIGUSR1 a
+/// telemetry dump ([`take_dump_request`]).
+pub fn install_signal_handlers() -> Result<(), String> {
+    #[cfg(unix)]
+    {
+        for sig in [libc::SIGINT, libc::SIGTERM, libc::SIGUSR1] {
+            // SAFETY: a zeroed sigaction is a valid "no flags, empty mask" value; the handler is
+            // an `extern "C"` function that only stores to atomics, which is async-signal-safe.
+            let r = unsafe {
+                let mut sa: libc::sigaction = core::mem::zeroed();
+                sa.sa_sigaction = on_signal as *const () as usize;
+                libc::sigemptyset(&mut sa.sa_mask);
+                libc::sigaction(sig, &sa, core::ptr::null_mut())
+            };
+            if r != 0 {
+                return Err(format!("sigaction({sig}): {}", last_os_error()));
+            }
+        }
+        Ok(())
+    }
+    #[cfg(not(unix))]
+    {
+        Err("signal handling is implemented for Unix only".into())
+    }
+}
+
+/// Whether SIGINT or SIGTERM arrived (or [`request_stop`] was called).
+pub fn stop_requested() -> bool {
+    STOP.load(Ordering::SeqCst)
+}
+
+/// Asks the service to stop, as SIGTERM would.
+pub fn request_stop() {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// Whether SIGUSR1 arrived since the last call.
+pub fn take_dump_request() -> bool {
+    DUMP.swap(false, Ordering::SeqCst)
+}
+
+/// Sends SIGTERM to process `pid` (the SIL client stops the `rsu serve` it started this way, so
+/// that the service prints its final telemetry).
+pub fn terminate(pid: u32) -> Result<(), String> {
+    #[cfg(unix)]
+    {
+        // SAFETY: kill has no memory-safety preconditions.
+        let r = unsafe { libc::kill(pid as libc::pid_t, libc::SIGTERM) };
+        if r == 0 {
+            Ok(())
+        } else {
+            Err(format!("kill({pid}, SIGTERM): {}", last_os_error()))
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = pid;
+        Err("signals are implemented for Unix only".into())
+    }
+}

@@ -1,0 +1,432 @@
+//! The safety filter after the policy: it replaces a CAV's command by braking when the command
+//! leads into a predicted conflict that braking can still avoid.
+//!
+//! Prediction, over [`SafetyConfig::horizon_s`] in steps of [`SafetyConfig::step_s`]:
+//! - every other BEV road user moves at its perceived velocity (constant velocity);
+//! - the CAV follows a kinematic bicycle from its BEV pose and speed and its reported steering
+//!   angle, under the command held (speed never below zero, steering angle within
+//!   ±[`SafetyConfig::max_steer`]);
+//! - bodies are discs: a vehicle two along its length (radius covering its half), a pedestrian
+//!   one of [`PEDESTRIAN_RADIUS_M`]; a conflict is two discs closer than the sum of their radii
+//!   plus [`SafetyConfig::margin_m`].
+//!
+//! If the command's prediction has a conflict and the braking plan (deceleration
+//! [`SafetyConfig::brake_mps2`], steering held) has none, the command becomes that braking plan
+//! and is flagged [`flags::SAFETY_OVERRIDE`]. If braking cannot avoid it either, the command is
+//! left alone and counted as unavoidable (braking would not help, and the policy may be steering
+//! or accelerating out of it). Road users that cannot reach the CAV within the horizon at their
+//! speeds are skipped before any prediction. The filter allocates nothing.
+
+use crate::wire::{flags, BevFrame, BevObject, CommandFrame, ObjectClass};
+
+/// Radius of a pedestrian's disc, m.
+pub const PEDESTRIAN_RADIUS_M: f32 = 0.5;
+
+/// The filter's settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SafetyConfig {
+    /// Whether the filter is on (off for evaluating the bare policy).
+    pub enabled: bool,
+    /// Prediction horizon, s.
+    pub horizon_s: f32,
+    /// Prediction step, s.
+    pub step_s: f32,
+    /// Deceleration of the braking plan, m/s² (positive).
+    pub brake_mps2: f32,
+    /// Extra clearance between discs, m.
+    pub margin_m: f32,
+    /// The CAVs' wheelbase, m.
+    pub wheelbase_m: f32,
+    /// The CAVs' largest steering angle, rad.
+    pub max_steer: f32,
+}
+
+impl Default for SafetyConfig {
+    fn default() -> Self {
+        SafetyConfig {
+            enabled: true,
+            horizon_s: 2.0,
+            step_s: 0.1,
+            brake_mps2: 6.0,
+            margin_m: 0.3,
+            wheelbase_m: 2.8,
+            max_steer: 0.6,
+        }
+    }
+}
+
+/// What the filter did in one tick.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SafetyOutcome {
+    /// Commands replaced by braking.
+    pub overrides: u8,
+    /// Commands with a conflict braking could not avoid.
+    pub unavoidable: u8,
+}
+
+/// Why a filter setting was refused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SafetyError {
+    /// A setting is NaN, infinite, zero or negative where it must be positive.
+    BadSetting(&'static str),
+}
+
+impl core::fmt::Display for SafetyError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            SafetyError::BadSetting(name) => {
+                write!(
+                    f,
+                    "safety filter setting {name} must be finite and positive"
+                )
+            }
+        }
+    }
+}
+
+impl std::error::Error for SafetyError {}
+
+/// Most prediction steps (horizon / step).
+pub const MAX_STEPS: usize = 64;
+
+#[derive(Clone, Copy)]
+struct Body {
+    discs: [[f32; 2]; 2],
+    n: usize,
+    radius: f32,
+}
+
+fn body(x: f32, y: f32, heading: f32, length: f32, width: f32, pedestrian: bool) -> Body {
+    if pedestrian {
+        return Body {
+            discs: [[x, y]; 2],
+            n: 1,
+            radius: PEDESTRIAN_RADIUS_M,
+        };
+    }
+    let (length, width) = (length.max(0.5), width.max(0.5));
+    let q = length / 4.0;
+    let (c, s) = (heading.cos(), heading.sin());
+    Body {
+        discs: [[x + c * q, y + s * q], [x - c * q, y - s * q]],
+        n: 2,
+        radius: (q * q + width * width / 4.0).sqrt(),
+    }
+}
+
+fn overlap(a: &Body, b: &Body, margin: f32) -> bool {
+    let reach = a.radius + b.radius + margin;
+    let r2 = reach * reach;
+    for p in &a.discs[..a.n] {
+        for q in &b.discs[..b.n] {
+            let (dx, dy) = (p[0] - q[0], p[1] - q[1]);
+            if dx * dx + dy * dy < r2 {
+                return true;
+            }
+        }
+    }
+    false
+}
+
+/// The safety filter.
+#[derive(Clone, Debug)]
+pub struct SafetyFilter {
+    cfg: SafetyConfig,
+    steps: usize,
+    near: [u8; crate::wire::MAX_OBJECTS],
+}
+
+impl SafetyFilter {
+    /// A filter with these settings.
+    pub fn new(cfg: SafetyConfig) -> Result<SafetyFilter, SafetyError> {
+        let check = |v: f32, name| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(SafetyError::BadSetting(name))
+            }
+        };
+        check(cfg.horizon_s, "horizon_s")?;
+        check(cfg.step_s, "step_s")?;
+        check(cfg.brake_mps2, "brake_mps2")?;
+        check(cfg.wheelbase_m, "wheelbase_m")?;
+        check(cfg.max_steer, "max_steer")?;
+        if !(cfg.margin_m.is_finite() && cfg.margin_m >= 0.0) {
+            return Err(SafetyError::BadSetting("margin_m"));
+        }
+        let steps = (cfg.horizon_s / cfg.step_s).ceil() as usize;
+        if steps > MAX_STEPS {
+            return Err(SafetyError::BadSetting(
+                "horizon_s / step_s (at most 64 steps)",
+            ));
+        }
+        Ok(SafetyFilter {
+            cfg,
+            steps,
+            near: [0; crate::wire::MAX_OBJECTS],
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &SafetyConfig {
+        &self.cfg
+    }
+
+    /// Checks every command of `out` (answering `frame`, which has passed validation) and
+    /// replaces the unsafe ones. Does nothing when the filter is off.
+    pub fn apply(&mut self, frame: &BevFrame, out: &mut CommandFrame) -> SafetyOutcome {
+        let mut outcome = SafetyOutcome::default();
+        if !self.cfg.enabled {
+            return outcome;
+        }
+        let objects = frame.objects();
+        let n = (out.cav_count as usize).min(frame.cavs().len());
+        for (cmd, report) in out.commands[..n].iter_mut().zip(frame.cavs()) {
+            let Some(ego) = objects.iter().find(|o| o.id == report.object_id) else {
+                continue;
+            };
+            let near = self.near_objects(ego, objects);
+            let plan = (cmd.accel, cmd.steer_rate);
+            if !self.conflict(ego, report.steering, plan, objects, near) {
+                continue;
+            }
+            let brake = (-self.cfg.brake_mps2, 0.0);
+            if self.conflict(ego, report.steering, brake, objects, near) {
+                outcome.unavoidable += 1;
+            } else {
+                cmd.accel = brake.0;
+                cmd.steer_rate = 0.0;
+                cmd.flags |= flags::SAFETY_OVERRIDE;
+                outcome.overrides += 1;
+            }
+        }
+        outcome
+    }
+
+    /// Marks in `self.near` the objects that could meet `ego` within the horizon; returns how
+    /// many.
+    fn near_objects(&mut self, ego: &BevObject, objects: &[BevObject]) -> usize {
+        let h = self.cfg.horizon_s;
+        let ego_speed = ego.speed() + self.cfg.brake_mps2.max(3.0) * h;
+        let mut n = 0;
+        for (i, o) in objects.iter().enumerate() {
+            if o.id == ego.id {
+                continue;
+            }
+            let reach = (ego_speed + o.speed()) * h
+                + (ego.length.hypot(ego.width) + o.length.hypot(o.width)) / 2.0
+                + self.cfg.margin_m
+                + 2.0 * PEDESTRIAN_RADIUS_M;
+            let (dx, dy) = (o.x - ego.x, o.y - ego.y);
+            if dx * dx + dy * dy <= reach * reach {
+                self.near[n] = i as u8;
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// Whether `ego` under `(accel, steer_rate)` held meets any of the near objects.
+    fn conflict(
+        &self,
+        ego: &BevObject,
+        steering: f32,
+        (accel, steer_rate): (f32, f32),
+        objects: &[BevObject],
+        near: usize,
+    ) -> bool {
+        if near == 0 {
+            return false;
+        }
+        let dt = self.cfg.step_s;
+        let (mut x, mut y, mut heading) = (ego.x, ego.y, ego.heading);
+        let mut v = ego.speed();
+        let mut steer = steering.clamp(-self.cfg.max_steer, self.cfg.max_steer);
+        for k in 1..=self.steps {
+            let t = k as f32 * dt;
+            steer = (steer + steer_rate * dt).clamp(-self.cfg.max_steer, self.cfg.max_steer);
+            let v_next = (v + accel * dt).max(0.0);
+            let v_mean = 0.5 * (v + v_next);
+            heading += v_mean * steer.tan() / self.cfg.wheelbase_m * dt;
+            x += v_mean * heading.cos() * dt;
+            y += v_mean * heading.sin() * dt;
+            v = v_next;
+            let me = body(x, y, heading, ego.length, ego.width, false);
+            for &i in &self.near[..near] {
+                let o = &objects[i as usize];
+                let ped = o.class == ObjectClass::Pedestrian as u8;
+                let other = body(
+                    o.x + o.vx * t,
+                    o.y + o.vy * t,
+                    o.heading,
+                    o.length,
+                    o.width,
+                    ped,
+                );
+                if overlap(&me, &other, self.cfg.margin_m) {
+                    return true;
+                }
+            }
+        }
+        false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::{CavCommand, CavReport};
+
+    fn car(id: u32, x: f32, y: f32, heading: f32, speed: f32) -> BevObject {
+        BevObject {
+            id,
+            class: ObjectClass::Car as u8,
+            x,
+            y,
+            heading,
+            vx: speed * heading.cos(),
+            vy: speed * heading.sin(),
+            length: 4.6,
+            width: 1.9,
+            quality: 1.0,
+            ..BevObject::EMPTY
+        }
+    }
+
+    /// A CAV (object 1) at the origin heading east at 10 m/s, commanded `accel`, and the others.
+    fn scene(accel: f32, others: &[BevObject]) -> (BevFrame, CommandFrame) {
+        let mut f = BevFrame::EMPTY;
+        f.push_object(car(1, 0.0, 0.0, 0.0, 10.0)).unwrap();
+        for o in others {
+            f.push_object(*o).unwrap();
+        }
+        f.push_cav(CavReport {
+            cav_id: 7,
+            object_id: 1,
+            ..CavReport::EMPTY
+        })
+        .unwrap();
+        let mut out = CommandFrame::EMPTY;
+        out.cav_count = 1;
+        out.commands[0] = CavCommand {
+            cav_id: 7,
+            flags: 0,
+            accel,
+            steer_rate: 0.0,
+        };
+        (f, out)
+    }
+
+    fn filter() -> SafetyFilter {
+        SafetyFilter::new(SafetyConfig::default()).unwrap()
+    }
+
+    #[test]
+    fn a_crossing_car_that_braking_avoids_gets_an_override() {
+        // A car coming from the south, 25 m ahead of the CAV's nose on its path, arriving in
+        // ~1.5 s: at 10 m/s the CAV would be there too; braking at 6 m/s² stops it in 8.3 m.
+        let crossing = car(2, 22.0, -15.0, core::f32::consts::FRAC_PI_2, 10.0);
+        let (f, mut out) = scene(1.0, &[crossing]);
+        let o = filter().apply(&f, &mut out);
+        assert_eq!(
+            o,
+            SafetyOutcome {
+                overrides: 1,
+                unavoidable: 0
+            }
+        );
+        let c = out.commands[0];
+        assert_eq!((c.accel, c.steer_rate), (-6.0, 0.0));
+        assert_ne!(c.flags & flags::SAFETY_OVERRIDE, 0);
+    }
+
+    #[test]
+    fn clear_roads_and_parallel_traffic_pass_untouched() {
+        let ahead_faster = car(2, 30.0, 0.0, 0.0, 14.0);
+        let oncoming_other_lane = car(3, 40.0, 3.5, core::f32::consts::PI, 10.0);
+        let far = car(4, 200.0, -200.0, 1.0, 10.0);
+        let (f, mut out) = scene(2.0, &[ahead_faster, oncoming_other_lane, far]);
+        let before = out;
+        assert_eq!(filter().apply(&f, &mut out), SafetyOutcome::default());
+        assert_eq!(out, before);
+    }
+
+    #[test]
+    fn a_conflict_braking_cannot_avoid_is_counted_and_left_alone() {
+        // A car already 3 m ahead and standing: no braking from 10 m/s stops in time.
+        let standing = car(2, 7.0, 0.0, 0.0, 0.0);
+        let (f, mut out) = scene(0.0, &[standing]);
+        let before = out;
+        let o = filter().apply(&f, &mut out);
+        assert_eq!(
+            o,
+            SafetyOutcome {
+                overrides: 0,
+                unavoidable: 1
+            }
+        );
+        assert_eq!(out, before);
+    }
+
+    #[test]
+    fn a_pedestrian_stepping_out_ahead_makes_the_cav_brake() {
+        let mut ped = car(5, 18.0, -3.0, core::f32::consts::FRAC_PI_2, 1.5);
+        ped.class = ObjectClass::Pedestrian as u8;
+        (ped.length, ped.width) = (0.5, 0.5);
+        let (f, mut out) = scene(0.0, &[ped]);
+        assert_eq!(filter().apply(&f, &mut out).overrides, 1);
+    }
+
+    #[test]
+    fn switched_off_it_changes_nothing() {
+        let crossing = car(2, 22.0, -15.0, core::f32::consts::FRAC_PI_2, 10.0);
+        let (f, mut out) = scene(1.0, &[crossing]);
+        let before = out;
+        let mut s = SafetyFilter::new(SafetyConfig {
+            enabled: false,
+            ..SafetyConfig::default()
+        })
+        .unwrap();
+        assert_eq!(s.apply(&f, &mut out), SafetyOutcome::default());
+        assert_eq!(out, before);
+    }
+
+    #[test]
+    fn bad_settings_are_refused_by_name() {
+        for (cfg, name) in [
+            (
+                SafetyConfig {
+                    horizon_s: f32::NAN,
+                    ..SafetyConfig::default()
+                },
+                "horizon_s",
+            ),
+            (
+                SafetyConfig {
+                    brake_mps2: -1.0,
+                    ..SafetyConfig::default()
+                },
+                "brake_mps2",
+            ),
+            (
+                SafetyConfig {
+                    margin_m: -0.1,
+                    ..SafetyConfig::default()
+                },
+                "margin_m",
+            ),
+            (
+                SafetyConfig {
+                    step_s: 0.001,
+                    ..SafetyConfig::default()
+                },
+                "horizon_s / step_s (at most 64 steps)",
+            ),
+        ] {
+            assert_eq!(
+                SafetyFilter::new(cfg).unwrap_err(),
+                SafetyError::BadSetting(name)
+            );
+        }
+    }
+}
