@@ -733,13 +733,14 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
         let tt = s["mean_travel_time_s"]
             .as_f64()
             .map_or("-".to_string(), |v| format!("{v:.2}"));
+        let c = |k: &str| s[k].as_u64().unwrap_or(0);
         writeln!(
             out,
             "{cavs:>5} {n:>9} {:>8} {:>11} {:>9} {:>9} {tt:>16}",
             n - f,
-            s["collisions"],
-            s["timeouts"],
-            s["off_road"]
+            c("collisions"),
+            c("timeouts"),
+            c("off_road")
         )?;
     }
     let us = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.0} µs"));

@@ -1,0 +1,260 @@
+//! The latency/jitter harness (issue 4): in-process ticks and two-process round trips, once idle
+//! and once with the other core loaded by a stress thread.
+//!
+//! `bash benches/jitter.sh` (builds `rsu` in release, then runs this). Options after `--`:
+//! `--quick` (a tenth of the samples), `--json FILE` (every figure as JSON lines).
+//!
+//! - **tick**: [`RtWorker::tick`] — map check, observation, role policies, safety filter,
+//!   deadline check — for 3 CAVs on busy synthetic frames (40 road users, 64 frames in turn), on
+//!   a thread pinned to the last CPU with SCHED_FIFO priority 80 where permitted (as the service's
+//!   RT thread); 10⁶ ticks.
+//! - **lockstep round trip**: this process publishes a frame over iceoryx2 to an `rsu serve`
+//!   child and waits (event-driven) for its answer; 10⁵ round trips.
+//! - **realtime**: 600 frames at 10 Hz; round trips and the service's deadline misses.
+//!
+//! "Loaded": a thread pinned to CPU 0 spins for the whole measurement (the RT thread is on the
+//! last CPU).
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use runtime::controller::Controller;
+use runtime::deadline::{Clock, MonotonicClock};
+use runtime::mapfile::MapFile;
+use runtime::policy::{random_weights, Architecture, Policy};
+use runtime::service::{RsuClient, RtAnswer, RtJob, RtWorker};
+use runtime::synthetic;
+use runtime::telemetry::Histogram;
+use runtime::wire::{BevFrame, CommandFrame};
+use weights::Role;
+
+struct Row {
+    what: &'static str,
+    load: &'static str,
+    h: Histogram,
+    misses: Option<u64>,
+}
+
+fn frames() -> Vec<BevFrame> {
+    let map = synthetic::cross_map();
+    (0..64)
+        .map(|i| synthetic::busy_frame(1 + i, 3, 40, &map))
+        .collect()
+}
+
+fn stress(stop: Arc<AtomicBool>) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let _ = runtime::os::pin_current_thread(0);
+        let mut x = 0u64;
+        while !stop.load(Ordering::Relaxed) {
+            for _ in 0..10_000 {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
+        }
+    })
+}
+
+fn ticks(n: usize) -> Histogram {
+    let arch = Architecture::default();
+    let policies = Role::ALL.map(|r| Policy::new(&random_weights(r, 1, &arch)).unwrap());
+    let controller = Controller::new(synthetic::cross_map(), policies).unwrap();
+    let frames = frames();
+    std::thread::spawn(move || {
+        let cpus = runtime::os::cpu_count();
+        if cpus > 1 {
+            let _ = runtime::os::pin_current_thread(cpus - 1);
+        }
+        if let Err(e) = runtime::os::set_realtime_priority(80) {
+            eprintln!("jitter: note: ticks without real-time priority ({e})");
+        }
+        let clock = MonotonicClock::new();
+        let mut w = RtWorker::new(controller, clock, 1, 0);
+        let mut a = RtAnswer {
+            cmd: CommandFrame::EMPTY,
+            late: false,
+        };
+        let mut h = Histogram::EMPTY;
+        for i in 0..n + 2_000 {
+            let job = RtJob {
+                frame: frames[i % frames.len()],
+                deadline_ns: u64::MAX,
+            };
+            let r = w.tick(&job, &mut a);
+            if i >= 2_000 {
+                h.record(r.tick_ns);
+            }
+        }
+        h
+    })
+    .join()
+    .unwrap()
+}
+
+struct Child {
+    child: std::process::Child,
+    prefix: String,
+}
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = runtime::os::terminate(self.child.id());
+        let _ = self.child.wait();
+    }
+}
+
+fn rsu_serve(dir: &std::path::Path, tag: &str, realtime: bool) -> Child {
+    let exe = std::env::current_exe().unwrap();
+    let rsu = exe.parent().unwrap().parent().unwrap().join("rsu");
+    assert!(
+        rsu.is_file(),
+        "{} missing: run `bash benches/jitter.sh` (it builds it)",
+        rsu.display()
+    );
+    let prefix = format!("rsu-jitter/{tag}-{}", std::process::id());
+    let child = std::process::Command::new(rsu)
+        .arg("serve")
+        .arg("--weights")
+        .arg(dir)
+        .arg("--map")
+        .arg(dir.join("map.json"))
+        .args(["--service", &prefix])
+        .arg(if realtime { "--realtime" } else { "--lockstep" })
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    Child { child, prefix }
+}
+
+/// Round trips to a fresh `rsu serve`: `n` frames, paced at `period` if given.
+fn round_trips(
+    dir: &std::path::Path,
+    tag: &str,
+    n: usize,
+    period: Option<Duration>,
+) -> (Histogram, u64) {
+    let child = rsu_serve(dir, tag, period.is_some());
+    let mut client = RsuClient::connect(&child.prefix).unwrap();
+    let start = client
+        .wait_telemetry(Duration::from_secs(30), |_| true)
+        .expect("rsu serve came up");
+    let frames = frames();
+    let mut h = Histogram::EMPTY;
+    let mut seq = start.counters.last_seq;
+    let t0 = Instant::now();
+    for i in 0..n {
+        if let Some(p) = period {
+            let due = t0 + p * i as u32;
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+        }
+        seq += 1;
+        let mut f = frames[i % frames.len()];
+        f.seq = seq;
+        let sent = Instant::now();
+        client.send(&f).unwrap();
+        let r = client.wait_reply(seq, Duration::from_millis(150));
+        assert!(r.cmd.is_some(), "frame {seq} unanswered");
+        h.record(sent.elapsed().as_nanos() as u64);
+    }
+    let end = client
+        .wait_telemetry(Duration::from_secs(3), |t| t.counters.last_seq >= seq)
+        .expect("final telemetry");
+    let d = end.since(&start);
+    assert_eq!(d.counters.rt_allocations, 0);
+    (h, d.counters.deadline_misses)
+}
+
+fn us(v: Option<u64>) -> String {
+    v.map_or("-".into(), |x| format!("{:.1}", x as f64 / 1e3))
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let quick = args.iter().any(|a| a == "--quick");
+    let json_out = args
+        .iter()
+        .position(|a| a == "--json")
+        .and_then(|i| args.get(i + 1))
+        .map(PathBuf::from);
+    let scale = if quick { 10 } else { 1 };
+    let dir = std::env::temp_dir().join(format!("rsu-jitter-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let arch = Architecture::default();
+    for role in Role::ALL {
+        let f = random_weights(role, 1, &arch);
+        std::fs::write(
+            dir.join(format!("{}.rsuw", role.name())),
+            f.to_bytes().unwrap(),
+        )
+        .unwrap();
+    }
+    let mf = MapFile::of(&synthetic::cross_map(), 1, "synthetic cross", 4);
+    std::fs::write(dir.join("map.json"), mf.to_json()).unwrap();
+
+    let mut rows = Vec::new();
+    for load in ["idle", "loaded"] {
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = (load == "loaded").then(|| stress(Arc::clone(&stop)));
+        eprintln!("jitter: {load}: {} in-process ticks …", 1_000_000 / scale);
+        rows.push(Row {
+            what: "tick, 3 CAVs (in-process)",
+            load,
+            h: ticks(1_000_000 / scale),
+            misses: None,
+        });
+        eprintln!("jitter: {load}: {} lockstep round trips …", 100_000 / scale);
+        let (h, m) = round_trips(&dir, load, 100_000 / scale, None);
+        rows.push(Row {
+            what: "round trip, lockstep (two processes)",
+            load,
+            h,
+            misses: Some(m),
+        });
+        let n = if quick { 100 } else { 600 };
+        eprintln!("jitter: {load}: {n} realtime frames at 10 Hz …");
+        let (h, m) = round_trips(&dir, load, n, Some(Duration::from_millis(100)));
+        rows.push(Row {
+            what: "round trip, realtime 10 Hz (two processes)",
+            load,
+            h,
+            misses: Some(m),
+        });
+        stop.store(true, Ordering::Relaxed);
+        if let Some(s) = s {
+            s.join().unwrap();
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    println!("| measurement | load | samples | p50 µs | p99 µs | p99.9 µs | p99.99 µs | max µs | deadline misses |");
+    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|");
+    let mut json = String::new();
+    for r in &rows {
+        let q = |p| r.h.quantile_ns(p);
+        println!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.what,
+            r.load,
+            r.h.count,
+            us(q(0.5)),
+            us(q(0.99)),
+            us(q(0.999)),
+            us(q(0.9999)),
+            us(Some(r.h.max_ns)),
+            r.misses.map_or("-".into(), |m| m.to_string())
+        );
+        json.push_str(
+            &serde_json::json!({
+                "measurement": r.what, "load": r.load, "latency_us": r.h.summary(),
+                "deadline_misses": r.misses,
+            })
+            .to_string(),
+        );
+        json.push('\n');
+    }
+    if let Some(p) = json_out {
+        std::fs::write(&p, json).unwrap();
+    }
+}
