@@ -21,7 +21,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use runtime::controller::Controller;
-use runtime::deadline::{Clock, MonotonicClock};
+use runtime::deadline::MonotonicClock;
 use runtime::mapfile::MapFile;
 use runtime::policy::{random_weights, Architecture, Policy};
 use runtime::service::{RsuClient, RtAnswer, RtJob, RtWorker};
