@@ -13,7 +13,9 @@
 //! - **realtime**: 600 frames at 10 Hz; round trips and the service's deadline misses.
 //!
 //! "Loaded": a thread pinned to CPU 0 spins for the whole measurement (the RT thread is on the
-//! last CPU).
+//! last CPU). Like `rsu serve`, the harness holds `/dev/cpu_dma_latency` at 0 µs (idle CPUs poll
+//! instead of halting) for the whole run. The `platform` rows measure what any program gets here:
+//! two threads waking each other, and the CPU time a pinned real-time busy loop loses.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -54,6 +56,53 @@ fn stress(stop: Arc<AtomicBool>) -> std::thread::JoinHandle<()> {
             }
         }
     })
+}
+
+/// `n` ticks paced at `period` (the frames of a 10 Hz RSU), each after a warm-up tick `warm`
+/// before it if given.
+fn paced_ticks(n: usize, period: Duration, warm: Option<Duration>) -> Histogram {
+    let arch = Architecture::default();
+    let policies = Role::ALL.map(|r| Policy::new(&random_weights(r, 1, &arch)).unwrap());
+    let controller = Controller::new(synthetic::cross_map(), policies).unwrap();
+    let frames = frames();
+    std::thread::spawn(move || {
+        let cpus = runtime::os::cpu_count();
+        if cpus > 1 {
+            let _ = runtime::os::pin_current_thread(cpus - 1);
+        }
+        let _ = runtime::os::set_realtime_priority(80);
+        let mut w = RtWorker::new(controller, MonotonicClock::new(), 1, 0);
+        let mut a = RtAnswer {
+            cmd: CommandFrame::EMPTY,
+            late: false,
+        };
+        let mut h = Histogram::EMPTY;
+        let t0 = Instant::now();
+        for i in 0..n {
+            let due = t0 + period * (i as u32 + 1);
+            let job = RtJob {
+                frame: frames[i % frames.len()],
+                deadline_ns: u64::MAX,
+            };
+            if let Some(lead) = warm {
+                if let Some(d) = (due - lead).checked_duration_since(Instant::now()) {
+                    std::thread::sleep(d);
+                }
+                let prev = RtJob {
+                    frame: frames[(i + frames.len() - 1) % frames.len()],
+                    deadline_ns: u64::MAX,
+                };
+                w.tick(&prev, &mut a);
+            }
+            if let Some(d) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(d);
+            }
+            h.record(w.tick(&job, &mut a).tick_ns);
+        }
+        h
+    })
+    .join()
+    .unwrap()
 }
 
 fn ticks(n: usize) -> Histogram {
@@ -164,7 +213,90 @@ fn round_trips(
         .expect("final telemetry");
     let d = end.since(&start);
     assert_eq!(d.counters.rt_allocations, 0);
+    let q = |h: &Histogram| us(h.quantile_ns(0.5));
+    eprintln!(
+        "jitter:   inside rsu serve: tick p50 {} µs, frame taken → command published p50 {} µs; client round trip p50 {} µs",
+        q(&d.tick),
+        q(&d.frame_to_command),
+        q(&h)
+    );
     (h, d.counters.deadline_misses)
+}
+
+/// The platform's floor: two threads waking each other with park/unpark (the service's
+/// internal wake-up), `n` round trips, paced at `period` if given.
+fn ping_pong(n: usize, period: Option<Duration>) -> Histogram {
+    let stop = Arc::new(AtomicBool::new(false));
+    let main = std::thread::current();
+    let flag = Arc::new(AtomicBool::new(false));
+    let (s2, f2) = (Arc::clone(&stop), Arc::clone(&flag));
+    let echo = std::thread::spawn(move || {
+        let cpus = runtime::os::cpu_count();
+        if cpus > 1 {
+            let _ = runtime::os::pin_current_thread(cpus - 1);
+        }
+        let _ = runtime::os::set_realtime_priority(80);
+        while !s2.load(Ordering::Acquire) {
+            if f2.swap(false, Ordering::AcqRel) {
+                main.unpark();
+            } else {
+                std::thread::park_timeout(Duration::from_millis(200));
+            }
+        }
+    });
+    let mut h = Histogram::EMPTY;
+    let t0 = Instant::now();
+    for i in 0..n {
+        if let Some(p) = period {
+            if let Some(w) = (t0 + p * i as u32).checked_duration_since(Instant::now()) {
+                std::thread::sleep(w);
+            }
+        }
+        let sent = Instant::now();
+        flag.store(true, Ordering::Release);
+        echo.thread().unpark();
+        while flag.load(Ordering::Acquire) {
+            std::thread::park_timeout(Duration::from_millis(10));
+        }
+        h.record(sent.elapsed().as_nanos() as u64);
+    }
+    stop.store(true, Ordering::Release);
+    echo.thread().unpark();
+    echo.join().unwrap();
+    h
+}
+
+/// Gaps a busy loop on a pinned real-time thread sees over `secs` (time the platform took
+/// away): counts per second above 20 µs, 100 µs and 1 ms, and the largest.
+fn gaps(secs: f64) -> [f64; 4] {
+    std::thread::spawn(move || {
+        let cpus = runtime::os::cpu_count();
+        if cpus > 1 {
+            let _ = runtime::os::pin_current_thread(cpus - 1);
+        }
+        let _ = runtime::os::set_realtime_priority(80);
+        let clock = MonotonicClock::new();
+        let end = (secs * 1e9) as u64;
+        let (mut c20, mut c100, mut c1000, mut max) = (0u64, 0u64, 0u64, 0u64);
+        let mut last = runtime::deadline::Clock::now_ns(&clock);
+        while last < end {
+            let now = runtime::deadline::Clock::now_ns(&clock);
+            let g = now - last;
+            c20 += u64::from(g > 20_000);
+            c100 += u64::from(g > 100_000);
+            c1000 += u64::from(g > 1_000_000);
+            max = max.max(g);
+            last = now;
+        }
+        [
+            c20 as f64 / secs,
+            c100 as f64 / secs,
+            c1000 as f64 / secs,
+            max as f64 / 1e3,
+        ]
+    })
+    .join()
+    .unwrap()
 }
 
 fn us(v: Option<u64>) -> String {
@@ -180,6 +312,10 @@ fn main() {
         .and_then(|i| args.get(i + 1))
         .map(PathBuf::from);
     let scale = if quick { 10 } else { 1 };
+    // As `rsu serve` does by default, for every row (it is system-wide while held).
+    let _idle = runtime::os::hold_low_latency_idle()
+        .map_err(|e| eprintln!("jitter: note: CPUs may idle deeply ({e})"))
+        .ok();
     let dir = std::env::temp_dir().join(format!("rsu-jitter-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let arch = Architecture::default();
@@ -195,14 +331,36 @@ fn main() {
     std::fs::write(dir.join("map.json"), mf.to_json()).unwrap();
 
     let mut rows = Vec::new();
+    let mut platform = Vec::new();
     for load in ["idle", "loaded"] {
         let stop = Arc::new(AtomicBool::new(false));
         let s = (load == "loaded").then(|| stress(Arc::clone(&stop)));
+        let g = gaps(if quick { 2.0 } else { 10.0 });
+        eprintln!(
+            "jitter: {load}: platform gaps on a pinned SCHED_FIFO busy loop: {:.0}/s > 20 µs, {:.1}/s > 100 µs, {:.2}/s > 1 ms, largest {:.0} µs",
+            g[0], g[1], g[2], g[3]
+        );
+        platform.push((load, g));
         eprintln!("jitter: {load}: {} in-process ticks …", 1_000_000 / scale);
         rows.push(Row {
             what: "tick, 3 CAVs (in-process)",
             load,
             h: ticks(1_000_000 / scale),
+            misses: None,
+        });
+        let n10 = if quick { 50 } else { 300 };
+        eprintln!("jitter: {load}: {n10} ticks at 10 Hz, cold and warmed …");
+        let p = Duration::from_millis(100);
+        rows.push(Row {
+            what: "tick, 3 CAVs, at 10 Hz (in-process)",
+            load,
+            h: paced_ticks(n10, p, None),
+            misses: None,
+        });
+        rows.push(Row {
+            what: "tick, 3 CAVs, at 10 Hz, warmed 2 ms before (in-process)",
+            load,
+            h: paced_ticks(n10, p, Some(runtime::service::WARM_LEAD)),
             misses: None,
         });
         eprintln!("jitter: {load}: {} lockstep round trips …", 100_000 / scale);
@@ -221,6 +379,21 @@ fn main() {
             load,
             h,
             misses: Some(m),
+        });
+        rows.push(Row {
+            what: "platform: park/unpark ping-pong, back to back",
+            load,
+            h: ping_pong(100_000 / scale, None),
+            misses: None,
+        });
+        rows.push(Row {
+            what: "platform: park/unpark ping-pong at 10 Hz",
+            load,
+            h: ping_pong(
+                if quick { 50 } else { 300 },
+                Some(Duration::from_millis(100)),
+            ),
+            misses: None,
         });
         stop.store(true, Ordering::Relaxed);
         if let Some(s) = s {
@@ -252,6 +425,14 @@ fn main() {
             })
             .to_string(),
         );
+        json.push('\n');
+    }
+    for (load, g) in &platform {
+        println!(
+            "\n{load}: a busy loop pinned to the RT CPU at SCHED_FIFO 80 lost the CPU {:.0} times/s for > 20 µs, {:.1}/s for > 100 µs, {:.2}/s for > 1 ms; longest {:.0} µs",
+            g[0], g[1], g[2], g[3]
+        );
+        json.push_str(&serde_json::json!({"platform_gaps": load, "per_s_over_20us": g[0], "per_s_over_100us": g[1], "per_s_over_1ms": g[2], "max_us": g[3]}).to_string());
         json.push('\n');
     }
     if let Some(p) = json_out {

@@ -157,8 +157,8 @@ impl Rsu {
         matches!(self.child.try_wait(), Ok(None))
     }
 
-    /// SIGTERM, wait, and the final telemetry it printed.
-    pub fn stop(mut self) -> serde_json::Value {
+    /// SIGTERM, wait, and every JSON line it printed (the last is the final telemetry).
+    pub fn stop(mut self) -> Vec<serde_json::Value> {
         use std::io::Read;
         runtime::os::terminate(self.child.id()).expect("SIGTERM");
         let status = self.child.wait().expect("wait for rsu");
@@ -170,7 +170,12 @@ impl Rsu {
             .unwrap()
             .read_to_string(&mut out)
             .unwrap();
-        last_json(&out)
+        let lines: Vec<serde_json::Value> = out
+            .lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect();
+        assert!(!lines.is_empty(), "no telemetry printed:\n{out}");
+        lines
     }
 }
 

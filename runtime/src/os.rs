@@ -38,6 +38,9 @@ pub fn cpu_count() -> usize {
 pub fn pin_current_thread(cpu: usize) -> Result<(), String> {
     #[cfg(target_os = "linux")]
     {
+        if cpu >= libc::CPU_SETSIZE as usize {
+            return Err(format!("sched_setaffinity(cpu {cpu}): no such CPU"));
+        }
         // SAFETY: `set` is a plain bit set initialised by CPU_ZERO before use; pid 0 is the
         // calling thread, and the size passed is the set's own size.
         let r = unsafe {
@@ -84,6 +87,27 @@ pub fn set_realtime_priority(priority: i32) -> Result<(), String> {
         let _ = priority;
         Err("real-time priority is implemented for Linux only".into())
     }
+}
+
+/// Holds the CPUs out of deep idle states while it lives (Linux PM QoS: `/dev/cpu_dma_latency`
+/// set to 0 µs), so a sleeping thread wakes in microseconds instead of the tens to hundreds a
+/// halted (virtual) CPU takes. Costs power: idle CPUs poll.
+#[derive(Debug)]
+pub struct LowLatencyIdle {
+    _file: std::fs::File,
+}
+
+/// Asks for [`LowLatencyIdle`].
+pub fn hold_low_latency_idle() -> Result<LowLatencyIdle, String> {
+    use std::io::Write;
+    let path = "/dev/cpu_dma_latency";
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)
+        .map_err(|e| format!("{path}: {e}"))?;
+    file.write_all(&0i32.to_ne_bytes())
+        .map_err(|e| format!("{path}: {e}"))?;
+    Ok(LowLatencyIdle { _file: file })
 }
 
 #[cfg(unix)]
@@ -137,22 +161,48 @@ pub fn take_dump_request() -> bool {
     DUMP.swap(false, Ordering::SeqCst)
 }
 
+/// Sends SIGUSR1 to process `pid`: `rsu serve` prints its telemetry as a JSON line.
+pub fn request_dump(pid: u32) -> Result<(), String> {
+    send(pid, libc::SIGUSR1)
+}
+
+#[cfg(unix)]
+fn send(pid: u32, sig: libc::c_int) -> Result<(), String> {
+    // SAFETY: kill has no memory-safety preconditions.
+    let r = unsafe { libc::kill(pid as libc::pid_t, sig) };
+    if r == 0 {
+        Ok(())
+    } else {
+        Err(format!("kill({pid}, {sig}): {}", last_os_error()))
+    }
+}
+
 /// Sends SIGTERM to process `pid` (the SIL client stops the `rsu serve` it started this way, so
 /// that the service prints its final telemetry).
 pub fn terminate(pid: u32) -> Result<(), String> {
     #[cfg(unix)]
     {
-        // SAFETY: kill has no memory-safety preconditions.
-        let r = unsafe { libc::kill(pid as libc::pid_t, libc::SIGTERM) };
-        if r == 0 {
-            Ok(())
-        } else {
-            Err(format!("kill({pid}, SIGTERM): {}", last_os_error()))
-        }
+        send(pid, libc::SIGTERM)
     }
     #[cfg(not(unix))]
     {
         let _ = pid;
         Err("signals are implemented for Unix only".into())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn refused_requests_are_errors_that_say_what_was_refused() {
+        let e = set_realtime_priority(1_000).unwrap_err();
+        assert!(e.contains("SCHED_FIFO priority 1000"), "{e}");
+        let e = pin_current_thread(100_000).unwrap_err();
+        assert!(e.contains("cpu 100000"), "{e}");
+        let e = terminate(u32::MAX / 2).unwrap_err();
+        assert!(e.contains("kill("), "{e}");
+        assert!(cpu_count() >= 1);
     }
 }

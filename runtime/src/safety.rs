@@ -89,7 +89,7 @@ impl std::error::Error for SafetyError {}
 /// Most prediction steps (horizon / step).
 pub const MAX_STEPS: usize = 64;
 
-#[derive(Clone, Copy)]
+#[derive(Clone, Copy, Debug)]
 struct Body {
     discs: [[f32; 2]; 2],
     n: usize,
@@ -133,7 +133,7 @@ fn overlap(a: &Body, b: &Body, margin: f32) -> bool {
 pub struct SafetyFilter {
     cfg: SafetyConfig,
     steps: usize,
-    near: [u8; crate::wire::MAX_OBJECTS],
+    near: [(Body, [f32; 2]); crate::wire::MAX_OBJECTS],
 }
 
 impl SafetyFilter {
@@ -163,7 +163,14 @@ impl SafetyFilter {
         Ok(SafetyFilter {
             cfg,
             steps,
-            near: [0; crate::wire::MAX_OBJECTS],
+            near: [(
+                Body {
+                    discs: [[0.0; 2]; 2],
+                    n: 0,
+                    radius: 0.0,
+                },
+                [0.0; 2],
+            ); crate::wire::MAX_OBJECTS],
         })
     }
 
@@ -185,13 +192,13 @@ impl SafetyFilter {
             let Some(ego) = objects.iter().find(|o| o.id == report.object_id) else {
                 continue;
             };
-            let near = self.near_objects(ego, objects);
+            let near = self.near_objects(ego, cmd.accel, objects);
             let plan = (cmd.accel, cmd.steer_rate);
-            if !self.conflict(ego, report.steering, plan, objects, near) {
+            if !self.conflict(ego, report.steering, plan, near) {
                 continue;
             }
             let brake = (-self.cfg.brake_mps2, 0.0);
-            if self.conflict(ego, report.steering, brake, objects, near) {
+            if self.conflict(ego, report.steering, brake, near) {
                 outcome.unavoidable += 1;
             } else {
                 cmd.accel = brake.0;
@@ -203,36 +210,39 @@ impl SafetyFilter {
         outcome
     }
 
-    /// Marks in `self.near` the objects that could meet `ego` within the horizon; returns how
-    /// many.
-    fn near_objects(&mut self, ego: &BevObject, objects: &[BevObject]) -> usize {
+    /// Keeps in `self.near` the bodies (at time 0) and velocities of the objects that could meet
+    /// `ego` within the horizon when it accelerates at most at `accel`; returns how many.
+    fn near_objects(&mut self, ego: &BevObject, accel: f32, objects: &[BevObject]) -> usize {
         let h = self.cfg.horizon_s;
-        let ego_speed = ego.speed() + self.cfg.brake_mps2.max(3.0) * h;
+        let ego_speed = ego.speed() + accel.max(0.0) * h;
+        let ego_half = ego.length.hypot(ego.width) / 2.0;
         let mut n = 0;
-        for (i, o) in objects.iter().enumerate() {
+        for o in objects {
             if o.id == ego.id {
                 continue;
             }
             let reach = (ego_speed + o.speed()) * h
-                + (ego.length.hypot(ego.width) + o.length.hypot(o.width)) / 2.0
+                + ego_half
+                + o.length.hypot(o.width) / 2.0
                 + self.cfg.margin_m
                 + 2.0 * PEDESTRIAN_RADIUS_M;
             let (dx, dy) = (o.x - ego.x, o.y - ego.y);
             if dx * dx + dy * dy <= reach * reach {
-                self.near[n] = i as u8;
+                let ped = o.class == ObjectClass::Pedestrian as u8;
+                let b = body(o.x, o.y, o.heading, o.length, o.width, ped);
+                self.near[n] = (b, [o.vx, o.vy]);
                 n += 1;
             }
         }
         n
     }
 
-    /// Whether `ego` under `(accel, steer_rate)` held meets any of the near objects.
+    /// Whether `ego` under `(accel, steer_rate)` held meets any of the `near` kept objects.
     fn conflict(
         &self,
         ego: &BevObject,
         steering: f32,
         (accel, steer_rate): (f32, f32),
-        objects: &[BevObject],
         near: usize,
     ) -> bool {
         if near == 0 {
@@ -252,17 +262,13 @@ impl SafetyFilter {
             y += v_mean * heading.sin() * dt;
             v = v_next;
             let me = body(x, y, heading, ego.length, ego.width, false);
-            for &i in &self.near[..near] {
-                let o = &objects[i as usize];
-                let ped = o.class == ObjectClass::Pedestrian as u8;
-                let other = body(
-                    o.x + o.vx * t,
-                    o.y + o.vy * t,
-                    o.heading,
-                    o.length,
-                    o.width,
-                    ped,
-                );
+            for (b, vel) in &self.near[..near] {
+                let (sx, sy) = (vel[0] * t, vel[1] * t);
+                let mut other = *b;
+                for d in &mut other.discs {
+                    d[0] += sx;
+                    d[1] += sy;
+                }
                 if overlap(&me, &other, self.cfg.margin_m) {
                     return true;
                 }

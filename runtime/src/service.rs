@@ -76,7 +76,13 @@ pub const DEFAULT_PREFIX: &str = "rsu";
 pub const INJECT_EVERY: u64 = 10;
 /// How often the telemetry snapshot is published.
 pub const TELEMETRY_PERIOD: Duration = Duration::from_millis(50);
+/// How long the I/O thread spins for the RT answer before it parks, ns (a tick is tens of µs;
+/// a wake-up from park costs about as much again on this kind of machine).
+pub const ANSWER_SPIN_NS: u64 = 200_000;
 const RING: usize = 8;
+/// How long before a realtime frame is due the RT thread warms its caches.
+pub const WARM_LEAD: Duration = Duration::from_millis(2);
+const MAX_PARK: Duration = Duration::from_millis(100);
 const EVENT_RING: usize = 4096;
 
 type Ipc = ipc::Service;
@@ -253,6 +259,8 @@ pub struct ServeConfig {
     pub rt_cpu: Option<usize>,
     /// Lock memory.
     pub lock_memory: bool,
+    /// Keep the CPUs out of deep idle states ([`os::hold_low_latency_idle`]).
+    pub low_latency_idle: bool,
 }
 
 impl ServeConfig {
@@ -269,6 +277,7 @@ impl ServeConfig {
             rt_priority: 80,
             rt_cpu: None,
             lock_memory: true,
+            low_latency_idle: true,
         }
     }
 }
@@ -345,6 +354,13 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
         self.alloc_base = alloc_count::thread_counts();
     }
 
+    /// Runs `job` through the decision core into `scratch` without counting it (cache warm-up).
+    fn warm(&mut self, job: &RtJob, scratch: &mut RtAnswer) {
+        if job.frame.map_id == self.map_id {
+            self.controller.process(&job.frame, &mut scratch.cmd);
+        }
+    }
+
     /// Answers one job into `answer`.
     pub fn tick(&mut self, job: &RtJob, answer: &mut RtAnswer) -> TickRecord {
         let t0 = self.clock.now_ns();
@@ -400,6 +416,13 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
 
     /// The RT loop: jobs in, answers and records out, until `stop`; unparks `wake` after each
     /// answer. Records that find their ring full are counted in `dropped`.
+    ///
+    /// With `warm_period` (realtime), the loop expects the next frame one period after the last
+    /// and, [`WARM_LEAD`] before it is due, runs the last frame once more into a scratch answer:
+    /// after 100 ms asleep the weights and buffers are out of the caches, and this puts them back
+    /// before the frame that counts arrives (measured: the 10 Hz tick goes from ~130 µs to the
+    /// lockstep ~30 µs). The warm-up tick is not an answer and not counted as a tick.
+    #[allow(clippy::too_many_arguments)]
     pub fn run(
         mut self,
         mut jobs: rtrb::Consumer<RtJob>,
@@ -408,16 +431,28 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
         wake: Thread,
         stop: &std::sync::atomic::AtomicBool,
         dropped: &AtomicU64,
+        warm_period: Option<Duration>,
     ) {
         let mut answer = RtAnswer {
             cmd: CommandFrame::EMPTY,
             late: false,
         };
+        let mut scratch = answer;
+        let mut last: Option<RtJob> = None;
+        let mut warm_at: Option<u64> = None;
         self.reset_alloc_base();
         loop {
             match jobs.pop() {
                 Ok(job) => {
                     let rec = self.tick(&job, &mut answer);
+                    if let Some(p) = warm_period {
+                        let due = self.clock.now_ns() + p.as_nanos() as u64;
+                        warm_at = Some(due.saturating_sub(WARM_LEAD.as_nanos() as u64));
+                        last = Some(RtJob {
+                            deadline_ns: u64::MAX,
+                            ..job
+                        });
+                    }
                     // The I/O thread drains answers before it sends the next job, so this ring
                     // is never full; if it were, the I/O thread sends the fallback on time.
                     let _ = answers.push(answer);
@@ -430,7 +465,17 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
                     if stop.load(Ordering::Acquire) {
                         return;
                     }
-                    thread::park_timeout(Duration::from_millis(100));
+                    let now = self.clock.now_ns();
+                    match (warm_at, &last) {
+                        (Some(t), Some(job)) if now >= t => {
+                            warm_at = None;
+                            self.warm(job, &mut scratch);
+                        }
+                        (Some(t), _) => {
+                            thread::park_timeout(Duration::from_nanos(t - now).min(MAX_PARK));
+                        }
+                        _ => thread::park_timeout(MAX_PARK),
+                    }
                 }
             }
         }
@@ -653,6 +698,14 @@ where
             warn("memory locking", e);
         }
     }
+    let _idle = if cfg.low_latency_idle {
+        os::hold_low_latency_idle()
+            .map_err(|e| warn("holding the CPUs out of deep idle", e))
+            .ok()
+    } else {
+        None
+    };
+    let warm = (cfg.mode == Mode::Realtime).then(|| Duration::from_nanos(cfg.period_ns));
     let io_thread = thread::current();
     let rt = {
         let (stop, dropped) = (Arc::clone(&stop), Arc::clone(&dropped));
@@ -677,7 +730,9 @@ where
                         warn("real-time priority", e);
                     }
                 }
-                worker.run(jobs_rx, answers_tx, ticks_tx, io_thread, &stop, &dropped);
+                worker.run(
+                    jobs_rx, answers_tx, ticks_tx, io_thread, &stop, &dropped, warm,
+                );
             })
             .map_err(|e| ServeError::Thread(e.to_string()))?
     };
@@ -741,6 +796,11 @@ where
                         if now >= v.fallback_at_ns {
                             miss = true;
                             break fallback_frame(&frame, flags::DEADLINE_MISS);
+                        }
+                        if now < v.arrival_ns + ANSWER_SPIN_NS {
+                            // A tick takes tens of µs: spinning briefly saves a wake-up.
+                            core::hint::spin_loop();
+                            continue;
                         }
                         thread::park_timeout(Duration::from_nanos(v.fallback_at_ns - now));
                     }

@@ -333,3 +333,49 @@ fn forward_runs_raw_observations_and_refuses_bad_input() {
         stderr(&o)
     );
 }
+
+#[test]
+fn serve_refuses_bad_set_up_with_one_error_line_each() {
+    let w = weights_dir("serve-bad");
+    let d = tmp("serve-bad-map");
+    let map = d.join("map.json");
+    let file = runtime::mapfile::MapFile::of(&runtime::synthetic::cross_map(), 1, "x", 4);
+    std::fs::write(&map, file.to_json()).unwrap();
+    let bad_map = d.join("bad.json");
+    std::fs::write(&bad_map, "{\"format\": \"rsu-map/1\"").unwrap();
+    let (w, map, bad_map) = (
+        w.to_str().unwrap(),
+        map.to_str().unwrap(),
+        bad_map.to_str().unwrap(),
+    );
+    for (args, expect) in [
+        (
+            vec!["--weights", w, "--map", "/nonexistent/map.json"],
+            "/nonexistent/map.json",
+        ),
+        (vec!["--weights", w, "--map", bad_map], "map file:"),
+        (
+            vec!["--weights", "/nonexistent", "--map", map],
+            "/nonexistent",
+        ),
+        (
+            vec!["--weights", w, "--map", map, "--budget-ms", "150"],
+            "budget",
+        ),
+        (
+            vec!["--weights", w, "--map", map, "--period-ms", "nan"],
+            "--period-ms",
+        ),
+        (
+            vec!["--weights", w, "--map", map, "--service", "has space"],
+            "service prefix",
+        ),
+    ] {
+        let mut a = vec!["serve"];
+        a.extend(&args);
+        let o = rsu(&a);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        let e = stderr(&o);
+        assert!(e.contains("error: ") && e.contains(expect), "{args:?}: {e}");
+    }
+}

@@ -46,7 +46,7 @@ fn ten_thousand_rt_thread_ticks_allocate_nothing_and_answer_every_job_in_order()
     let mut after_warmup = None;
     let mut last = None;
     std::thread::scope(|s| {
-        let rt = s.spawn(|| worker.run(jobs_rx, answers_tx, records_tx, me, &stop, &dropped));
+        let rt = s.spawn(|| worker.run(jobs_rx, answers_tx, records_tx, me, &stop, &dropped, None));
         for i in 0..total {
             let mut frame = frames[i as usize % frames.len()];
             frame.seq = i + 1;

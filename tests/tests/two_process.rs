@@ -219,10 +219,20 @@ fn a_killed_sim_makes_the_input_stale_and_a_new_sim_is_served_by_the_same_runtim
     assert!(u(s, "frames_sent") > 0);
     assert_eq!(u(s, "answered"), u(s, "frames_sent"), "{s}");
     assert_eq!(u(&j["rsu"], "ticks"), u(s, "frames_sent"));
-    let last = rsu.stop();
-    assert!(u(&last, "stale_events") >= 1, "{last}");
-    assert!(u(&last, "frames") >= u(&stale, "frames") + u(s, "frames_sent"));
-    assert_eq!(u(&last, "rt_allocations"), 0);
+    // SIGUSR1 prints the telemetry now; SIGTERM prints it once more and stops.
+    runtime::os::request_dump(rsu.child.id()).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let lines = rsu.stop();
+    assert_eq!(
+        lines.len(),
+        2,
+        "one line on SIGUSR1, one at exit: {lines:?}"
+    );
+    let last = &lines[1];
+    assert!(u(&lines[0], "snapshot") < u(last, "snapshot"));
+    assert!(u(last, "stale_events") >= 1, "{last}");
+    assert!(u(last, "frames") >= u(&stale, "frames") + u(s, "frames_sent"));
+    assert_eq!(u(last, "rt_allocations"), 0);
 }
 
 /// The first seed whose single CAV goes straight on cross4 (a constant policy keeps its lane).

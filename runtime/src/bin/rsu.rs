@@ -129,6 +129,10 @@ struct ServeArgs {
     /// Do not lock memory.
     #[arg(long)]
     no_mlock: bool,
+    /// Let idle CPUs sleep deeply (by default the service holds /dev/cpu_dma_latency at 0 µs,
+    /// which makes wake-ups fast and costs power).
+    #[arg(long)]
+    allow_deep_idle: bool,
 }
 
 fn main() -> ExitCode {
@@ -266,6 +270,9 @@ struct BenchArgs {
     /// Print one JSON object (otherwise a short table).
     #[arg(long)]
     json: bool,
+    /// Tick without the safety filter (to see its cost).
+    #[arg(long)]
+    no_safety: bool,
 }
 
 #[derive(Serialize)]
@@ -275,6 +282,7 @@ struct BenchReport {
     ticks: usize,
     weights: String,
     kernel: &'static str,
+    safety_filter: bool,
     p50_us: f64,
     p99_us: f64,
     p999_us: f64,
@@ -381,7 +389,13 @@ fn bench(a: &BenchArgs) -> Result<(), String> {
     let frames: Vec<BevFrame> = (0..64)
         .map(|i| synthetic::busy_frame(a.seed + i, a.cavs, a.objects, &map))
         .collect();
-    let mut rsu = Controller::new(map, policies).map_err(|e| e.to_string())?;
+    let mut rsu = Controller::new(map, policies)
+        .map_err(|e| e.to_string())?
+        .with_safety(runtime::safety::SafetyConfig {
+            enabled: !a.no_safety,
+            ..runtime::safety::SafetyConfig::default()
+        })
+        .map_err(|e| e.to_string())?;
     let mut out = CommandFrame::EMPTY;
     for i in 0..a.warmup {
         rsu.process(&frames[i % frames.len()], &mut out);
@@ -412,6 +426,7 @@ fn bench(a: &BenchArgs) -> Result<(), String> {
         ticks: a.ticks,
         weights: source,
         kernel: kernel.name(),
+        safety_filter: !a.no_safety,
         p50_us: percentile_us(&samples, 0.50),
         p99_us: percentile_us(&samples, 0.99),
         p999_us: percentile_us(&samples, 0.999),
@@ -581,6 +596,7 @@ fn serve(a: &ServeArgs) -> Result<(), String> {
         rt_priority: a.rt_priority,
         rt_cpu: a.rt_cpu,
         lock_memory: !a.no_mlock,
+        low_latency_idle: !a.allow_deep_idle,
     };
     eprintln!(
         "rsu: serving {} (map id {}) on {p}/bev -> {p}/cmd, {:?}, period {} ms, budget {} ms, safety filter {}{}",
