@@ -58,20 +58,37 @@ fn stress(stop: Arc<AtomicBool>) -> std::thread::JoinHandle<()> {
     })
 }
 
-/// `n` ticks paced at `period` (the frames of a 10 Hz RSU), each after a warm-up tick `warm`
-/// before it if given.
-fn paced_ticks(n: usize, period: Duration, warm: Option<Duration>) -> Histogram {
-    let arch = Architecture::default();
-    let policies = Role::ALL.map(|r| Policy::new(&random_weights(r, 1, &arch)).unwrap());
-    let controller = Controller::new(synthetic::cross_map(), policies).unwrap();
-    let frames = frames();
+/// Runs `f` on a thread set up as the service's RT thread: pinned to the last CPU, SCHED_FIFO 80
+/// where permitted.
+fn on_rt_cpu<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> T {
     std::thread::spawn(move || {
         let cpus = runtime::os::cpu_count();
         if cpus > 1 {
             let _ = runtime::os::pin_current_thread(cpus - 1);
         }
-        let _ = runtime::os::set_realtime_priority(80);
-        let mut w = RtWorker::new(controller, MonotonicClock::new(), 1, 0);
+        if let Err(e) = runtime::os::set_realtime_priority(80) {
+            eprintln!("jitter: note: no real-time priority ({e})");
+        }
+        f()
+    })
+    .join()
+    .unwrap()
+}
+
+/// An RT worker for the synthetic map with seeded random policies (safety filter on).
+fn worker() -> RtWorker<runtime::geometry::RouteMap, MonotonicClock> {
+    let arch = Architecture::default();
+    let policies = Role::ALL.map(|r| Policy::new(&random_weights(r, 1, &arch)).unwrap());
+    let controller = Controller::new(synthetic::cross_map(), policies).unwrap();
+    RtWorker::new(controller, MonotonicClock::new(), 1, 0)
+}
+
+/// `n` ticks paced at `period` (the frames of a 10 Hz RSU), each after a warm-up tick `warm`
+/// before it if given.
+fn paced_ticks(n: usize, period: Duration, warm: Option<Duration>) -> Histogram {
+    let frames = frames();
+    let mut w = worker();
+    on_rt_cpu(move || {
         let mut a = RtAnswer {
             cmd: CommandFrame::EMPTY,
             late: false,
@@ -101,25 +118,12 @@ fn paced_ticks(n: usize, period: Duration, warm: Option<Duration>) -> Histogram 
         }
         h
     })
-    .join()
-    .unwrap()
 }
 
 fn ticks(n: usize) -> Histogram {
-    let arch = Architecture::default();
-    let policies = Role::ALL.map(|r| Policy::new(&random_weights(r, 1, &arch)).unwrap());
-    let controller = Controller::new(synthetic::cross_map(), policies).unwrap();
     let frames = frames();
-    std::thread::spawn(move || {
-        let cpus = runtime::os::cpu_count();
-        if cpus > 1 {
-            let _ = runtime::os::pin_current_thread(cpus - 1);
-        }
-        if let Err(e) = runtime::os::set_realtime_priority(80) {
-            eprintln!("jitter: note: ticks without real-time priority ({e})");
-        }
-        let clock = MonotonicClock::new();
-        let mut w = RtWorker::new(controller, clock, 1, 0);
+    let mut w = worker();
+    on_rt_cpu(move || {
         let mut a = RtAnswer {
             cmd: CommandFrame::EMPTY,
             late: false,
@@ -137,8 +141,6 @@ fn ticks(n: usize) -> Histogram {
         }
         h
     })
-    .join()
-    .unwrap()
 }
 
 struct Child {
@@ -269,12 +271,7 @@ fn ping_pong(n: usize, period: Option<Duration>) -> Histogram {
 /// Gaps a busy loop on a pinned real-time thread sees over `secs` (time the platform took
 /// away): counts per second above 20 µs, 100 µs and 1 ms, and the largest.
 fn gaps(secs: f64) -> [f64; 4] {
-    std::thread::spawn(move || {
-        let cpus = runtime::os::cpu_count();
-        if cpus > 1 {
-            let _ = runtime::os::pin_current_thread(cpus - 1);
-        }
-        let _ = runtime::os::set_realtime_priority(80);
+    on_rt_cpu(move || {
         let clock = MonotonicClock::new();
         let end = (secs * 1e9) as u64;
         let (mut c20, mut c100, mut c1000, mut max) = (0u64, 0u64, 0u64, 0u64);
@@ -295,8 +292,6 @@ fn gaps(secs: f64) -> [f64; 4] {
             max as f64 / 1e3,
         ]
     })
-    .join()
-    .unwrap()
 }
 
 fn us(v: Option<u64>) -> String {
