@@ -92,6 +92,7 @@ fn paced_ticks(n: usize, period: Duration, warm: Option<Duration>) -> Histogram 
         let mut a = RtAnswer {
             cmd: CommandFrame::EMPTY,
             late: false,
+            job: 0,
         };
         let mut h = Histogram::EMPTY;
         let t0 = Instant::now();
@@ -100,6 +101,7 @@ fn paced_ticks(n: usize, period: Duration, warm: Option<Duration>) -> Histogram 
             let job = RtJob {
                 frame: frames[i % frames.len()],
                 deadline_ns: u64::MAX,
+                job: 0,
             };
             if let Some(lead) = warm {
                 if let Some(d) = (due - lead).checked_duration_since(Instant::now()) {
@@ -108,6 +110,7 @@ fn paced_ticks(n: usize, period: Duration, warm: Option<Duration>) -> Histogram 
                 let prev = RtJob {
                     frame: frames[(i + frames.len() - 1) % frames.len()],
                     deadline_ns: u64::MAX,
+                    job: 0,
                 };
                 w.tick(&prev, &mut a);
             }
@@ -127,12 +130,14 @@ fn ticks(n: usize) -> Histogram {
         let mut a = RtAnswer {
             cmd: CommandFrame::EMPTY,
             late: false,
+            job: 0,
         };
         let mut h = Histogram::EMPTY;
         for i in 0..n + 2_000 {
             let job = RtJob {
                 frame: frames[i % frames.len()],
                 deadline_ns: u64::MAX,
+                job: 0,
             };
             let r = w.tick(&job, &mut a);
             if i >= 2_000 {

@@ -161,7 +161,17 @@ impl Rsu {
     pub fn stop(mut self) -> Vec<serde_json::Value> {
         use std::io::Read;
         runtime::os::terminate(self.child.id()).expect("SIGTERM");
-        let status = self.child.wait().expect("wait for rsu");
+        let end = Instant::now() + Duration::from_secs(10);
+        let status = loop {
+            if let Some(s) = self.child.try_wait().expect("wait for rsu") {
+                break s;
+            }
+            assert!(
+                Instant::now() < end,
+                "rsu serve did not stop within 10 s of SIGTERM"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        };
         assert!(status.success(), "rsu serve exited with {status}");
         let mut out = String::new();
         self.child

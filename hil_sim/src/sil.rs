@@ -12,7 +12,8 @@
 //! published; in lockstep the client waits for the answer with that number up to
 //! [`SilOptions::answer_timeout`]; in realtime it first waits for the next period boundary of the
 //! wall clock. After [`UNREACHABLE_AFTER`] unanswered frames in a row it stops waiting (the
-//! runtime is down) and only picks up answers that have arrived, until one comes again. At the end
+//! runtime is down) and only picks up answers that have arrived — every [`PROBE_EVERY`]th frame
+//! still waits the full time — until one comes again. At the end
 //! of each episode it sends a frame without CAVs, so the service forgets them.
 
 use std::path::{Path, PathBuf};
@@ -32,6 +33,8 @@ use crate::world::MovementInfo;
 
 /// Unanswered frames in a row after which the SIL client stops waiting for answers.
 pub const UNREACHABLE_AFTER: u32 = 3;
+/// While unreachable, one frame in this many waits the full answer timeout again.
+pub const PROBE_EVERY: u32 = 10;
 
 /// Writes the commands of `answer` for `cavs` into `out` (NaN: no command for that CAV).
 fn commands_into(answer: Option<&CommandFrame>, cavs: &[CavInput<'_>], out: &mut [[f64; 2]]) {
@@ -214,7 +217,10 @@ impl SilLink {
         }
         let unreachable = self.misses_in_row >= UNREACHABLE_AFTER;
         self.stats.unreachable_frames += u64::from(unreachable);
-        let timeout = if unreachable {
+        // While unreachable, every PROBE_EVERY-th frame still waits the full time, so a runtime
+        // that comes back is noticed even if its answers are slower than the next frame.
+        let probe = self.misses_in_row.is_multiple_of(PROBE_EVERY);
+        let timeout = if unreachable && !probe {
             Duration::ZERO
         } else {
             self.opts.answer_timeout
@@ -237,7 +243,12 @@ impl SilLink {
             }
             None => {
                 s.unanswered += 1;
-                self.misses_in_row += 1;
+                // A late answer to an earlier frame also shows the runtime is there.
+                self.misses_in_row = if r.other > 0 {
+                    0
+                } else {
+                    self.misses_in_row + 1
+                };
             }
         }
         r.cmd

@@ -133,7 +133,7 @@ pub enum Admission {
     Duplicate,
     /// An older sequence number than the previous frame: drop it.
     OutOfOrder,
-    /// After a stale silence, a number not above the last one: a new stream; serve it.
+    /// After a stale silence, a number below the last one: a new stream; serve it.
     Resync,
 }
 
@@ -236,8 +236,8 @@ impl DeadlineMonitor {
             Some(last) if seq > last => Admission::Fresh {
                 missed: seq - last - 1,
             },
-            Some(_) if stale => Admission::Resync,
             Some(last) if seq == last => Admission::Duplicate,
+            Some(_) if stale => Admission::Resync,
             Some(_) => Admission::OutOfOrder,
         };
         let deadline_ns = now_ns + self.budget_ns;
@@ -420,6 +420,9 @@ mod tests {
             m.on_frame(2, 2, 400 * MS).admission,
             Admission::Fresh { missed: 0 }
         );
+        // After a silence the same number is still a duplicate.
+        assert!(m.poll_stale(600 * MS).is_some());
+        assert_eq!(m.on_frame(2, 2, 600 * MS).admission, Admission::Duplicate);
         // A gap that is merely late (stale, but the next number) is simply fresh.
         let v = m.on_frame(3, 2, 700 * MS);
         assert_eq!(v.admission, Admission::Fresh { missed: 0 });

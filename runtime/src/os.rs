@@ -34,6 +34,33 @@ pub fn cpu_count() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
+/// The CPU for the RT thread: the highest this process may run on (from its affinity mask, so
+/// `taskset` and cpusets are respected); `None` with a single CPU.
+pub fn rt_cpu() -> Option<usize> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: `set` is a plain bit set that sched_getaffinity fills; the size passed is its
+        // own size; pid 0 is the calling thread.
+        let (r, set) = unsafe {
+            let mut set: libc::cpu_set_t = core::mem::zeroed();
+            let r = libc::sched_getaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &mut set);
+            (r, set)
+        };
+        if r != 0 {
+            return None;
+        }
+        let allowed: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
+            // SAFETY: `i` is below CPU_SETSIZE, the set's capacity.
+            .filter(|&i| unsafe { libc::CPU_ISSET(i, &set) })
+            .collect();
+        (allowed.len() > 1).then(|| allowed[allowed.len() - 1])
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        None
+    }
+}
+
 /// Pins the calling thread to CPU `cpu`.
 pub fn pin_current_thread(cpu: usize) -> Result<(), String> {
     #[cfg(target_os = "linux")]
@@ -204,5 +231,8 @@ mod tests {
         let e = terminate(u32::MAX / 2).unwrap_err();
         assert!(e.contains("kill("), "{e}");
         assert!(cpu_count() >= 1);
+        if let Some(c) = rt_cpu() {
+            assert!(c >= 1 && c < cpu_count().max(c + 1));
+        }
     }
 }

@@ -14,7 +14,8 @@
 //! [`SafetyConfig::brake_mps2`], steering held) has none, the command becomes that braking plan
 //! and is flagged [`flags::SAFETY_OVERRIDE`]. If braking cannot avoid it either, the command is
 //! left alone and counted as unavoidable (braking would not help, and the policy may be steering
-//! or accelerating out of it). Road users that cannot reach the CAV within the horizon at their
+//! or accelerating out of it). Fallback commands are checked too: the fallback's gentle braking
+//! may not be enough, and then the harder brake replaces it. Road users that cannot reach the CAV within the horizon at their
 //! speeds are skipped before any prediction. The filter allocates nothing.
 
 use crate::wire::{flags, BevFrame, BevObject, CommandFrame, ObjectClass};

@@ -289,6 +289,8 @@ pub struct RtJob {
     pub frame: BevFrame,
     /// Its deadline on the service clock, ns.
     pub deadline_ns: u64,
+    /// The I/O thread's number for this job (+1 per job), echoed in the answer.
+    pub job: u64,
 }
 
 /// The RT thread's answer to a job.
@@ -298,6 +300,8 @@ pub struct RtAnswer {
     pub cmd: CommandFrame,
     /// The tick finished after the deadline (the commands are then the fallback).
     pub late: bool,
+    /// The job this answers.
+    pub job: u64,
 }
 
 /// What one RT tick did, for telemetry.
@@ -409,6 +413,7 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
             out.flags |= flags::FALLBACK | flags::DEADLINE_MISS;
         }
         answer.late = rec.late;
+        answer.job = job.job;
         rec.tick_ns = t1.saturating_sub(t0);
         rec.allocs = alloc_count::thread_counts().since(self.alloc_base);
         rec
@@ -436,6 +441,7 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
         let mut answer = RtAnswer {
             cmd: CommandFrame::EMPTY,
             late: false,
+            job: 0,
         };
         let mut scratch = answer;
         let mut last: Option<RtJob> = None;
@@ -445,6 +451,11 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
             match jobs.pop() {
                 Ok(job) => {
                     let rec = self.tick(&job, &mut answer);
+                    // The record first: once the answer is out, telemetry may count the frame,
+                    // and its tick must already be in the ring.
+                    if records.push(rec).is_err() {
+                        dropped.fetch_add(1, Ordering::Relaxed);
+                    }
                     if let Some(p) = warm_period {
                         let due = self.clock.now_ns() + p.as_nanos() as u64;
                         warm_at = Some(due.saturating_sub(WARM_LEAD.as_nanos() as u64));
@@ -457,9 +468,6 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
                     // is never full; if it were, the I/O thread sends the fallback on time.
                     let _ = answers.push(answer);
                     wake.unpark();
-                    if records.push(rec).is_err() {
-                        dropped.fetch_add(1, Ordering::Relaxed);
-                    }
                 }
                 Err(_) => {
                     if stop.load(Ordering::Acquire) {
@@ -668,8 +676,15 @@ where
     let (answers_tx, mut answers_rx) = rtrb::RingBuffer::<RtAnswer>::new(RING);
     let (ticks_tx, ticks_rx) = rtrb::RingBuffer::<TickRecord>::new(EVENT_RING);
     let (mut io_tx, io_rx) = rtrb::RingBuffer::<IoRecord>::new(EVENT_RING);
-    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop_rt = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop_tel = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let dropped = Arc::new(AtomicU64::new(0));
+    // Before any thread starts, so every mapping they make is locked too.
+    if cfg.lock_memory {
+        if let Err(e) = os::lock_memory() {
+            warn("memory locking", e);
+        }
+    }
 
     let mut base = Telemetry::EMPTY;
     base.period_ns = cfg.period_ns;
@@ -680,7 +695,7 @@ where
 
     // Telemetry thread, with its own node; it signals readiness once it publishes.
     let tel = {
-        let (stop, dropped, names) = (Arc::clone(&stop), Arc::clone(&dropped), names.clone());
+        let (stop, dropped, names) = (Arc::clone(&stop_tel), Arc::clone(&dropped), names.clone());
         let stats = cfg.stats_file.clone();
         let clock = Arc::clone(&clock);
         thread::Builder::new()
@@ -693,11 +708,6 @@ where
             .map_err(|e| ServeError::Thread(e.to_string()))?
     };
 
-    if cfg.lock_memory {
-        if let Err(e) = os::lock_memory() {
-            warn("memory locking", e);
-        }
-    }
     let _idle = if cfg.low_latency_idle {
         os::hold_low_latency_idle()
             .map_err(|e| warn("holding the CPUs out of deep idle", e))
@@ -708,7 +718,7 @@ where
     let warm = (cfg.mode == Mode::Realtime).then(|| Duration::from_nanos(cfg.period_ns));
     let io_thread = thread::current();
     let rt = {
-        let (stop, dropped) = (Arc::clone(&stop), Arc::clone(&dropped));
+        let (stop, dropped) = (Arc::clone(&stop_rt), Arc::clone(&dropped));
         let worker = RtWorker::new(
             controller,
             Arc::clone(&clock),
@@ -719,8 +729,7 @@ where
         thread::Builder::new()
             .name("rsu-rt".into())
             .spawn(move || {
-                let cpus = os::cpu_count();
-                if let Some(cpu) = cpu.or((cpus > 1).then(|| cpus - 1)) {
+                if let Some(cpu) = cpu.or_else(os::rt_cpu) {
                     if let Err(e) = os::pin_current_thread(cpu) {
                         warn("pinning the RT thread", e);
                     }
@@ -737,6 +746,13 @@ where
             .map_err(|e| ServeError::Thread(e.to_string()))?
     };
     let rt_thread = rt.thread().clone();
+    // The I/O thread sends the deadline fallbacks, so it runs at real-time priority too (just
+    // below the RT thread); set after the other threads are spawned, which must not inherit it.
+    if cfg.rt_priority > 1 {
+        if let Err(e) = os::set_realtime_priority(cfg.rt_priority - 1) {
+            warn("real-time priority for the I/O thread", e);
+        }
+    }
 
     let mut push_io = |r: IoRecord| {
         if io_tx.push(r).is_err() {
@@ -745,6 +761,7 @@ where
     };
     let mut known: heapless::Vec<u32, MAX_CAVS> = heapless::Vec::new();
     let mut last = BevFrame::EMPTY;
+    let mut job = 0u64;
     let io_base = alloc_count::thread_counts();
     while !os::stop_requested() {
         let now = clock.now_ns();
@@ -755,10 +772,13 @@ where
         let _ = io
             .listener
             .timed_wait(|_| {}, Duration::from_nanos(wake_at.saturating_sub(now)));
+        // Every frame of this drain counts as arrived at the wake-up: a frame that queued while
+        // an earlier one was being answered gets no extra time (conservative).
+        let woke = clock.now_ns();
         while let Ok(Some(sample)) = io.subscriber.receive() {
             let frame: BevFrame = *sample;
             drop(sample);
-            let v = monitor.on_frame(frame.seq, frame.cavs().len(), clock.now_ns());
+            let v = monitor.on_frame(frame.seq, frame.cavs().len(), woke);
             match v.admission {
                 Admission::Duplicate | Admission::OutOfOrder => {
                     push_io(IoRecord::Dropped(v.admission));
@@ -773,10 +793,12 @@ where
                 let _ = known.push(r.cav_id);
             }
             last = frame;
+            job += 1;
             let queued = jobs_tx
                 .push(RtJob {
                     frame,
                     deadline_ns: v.deadline_ns,
+                    job,
                 })
                 .is_ok();
             rt_thread.unpark();
@@ -786,7 +808,7 @@ where
                     break fallback_frame(&frame, flags::DEADLINE_MISS);
                 }
                 match answers_rx.pop() {
-                    Ok(a) if a.cmd.seq == frame.seq => {
+                    Ok(a) if a.job == job => {
                         miss = a.late;
                         break a.cmd;
                     }
@@ -856,9 +878,15 @@ where
             }
         }
     }
-    stop.store(true, Ordering::Release);
+    // RT first, so its last records are in the rings; then whatever it answered late; then
+    // telemetry, which folds everything before it returns the final snapshot.
+    stop_rt.store(true, Ordering::Release);
     rt_thread.unpark();
     let _ = rt.join();
+    while answers_rx.pop().is_ok() {
+        push_io(IoRecord::LateDropped);
+    }
+    stop_tel.store(true, Ordering::Release);
     let tel = tel
         .join()
         .map_err(|_| ServeError::Thread("telemetry thread panicked".into()))?;
@@ -889,11 +917,13 @@ fn telemetry_loop(
     let mut last_file = Instant::now();
     loop {
         let stopping = stop.load(Ordering::Acquire);
-        while let Ok(r) = ticks.pop() {
-            fold_tick(&mut t, &r);
-        }
+        // I/O records first: an answered frame's tick record was pushed before its answer, so
+        // every tick of the frames counted here is in the ring by now.
         while let Ok(r) = io.pop() {
             fold_io(&mut t, &r);
+        }
+        while let Ok(r) = ticks.pop() {
+            fold_tick(&mut t, &r);
         }
         t.counters.telemetry_dropped = dropped.load(Ordering::Relaxed);
         t.uptime_ns = clock.now_ns();
@@ -947,6 +977,9 @@ pub struct RsuClient {
     listener: Listener<Ipc>,
     telemetry: Subscriber<Ipc, Telemetry, ()>,
     latest: Option<Telemetry>,
+    /// Bit k: frame `answered_top - k` has had its answer (for telling duplicates apart).
+    answered: u64,
+    answered_top: u64,
 }
 
 /// What came back for one frame.
@@ -958,7 +991,7 @@ pub struct Reply {
     pub stale: u32,
     /// Other command frames that arrived meanwhile (answers to other frames).
     pub other: u32,
-    /// Further answers with the same sequence number (should be 0).
+    /// Answers to frames that had already been answered (should be 0).
     pub duplicates: u32,
 }
 
@@ -996,6 +1029,8 @@ impl RsuClient {
             telemetry,
             _node: node,
             latest: None,
+            answered: 0,
+            answered_top: 0,
         })
     }
 
@@ -1013,7 +1048,7 @@ impl RsuClient {
 
     /// Collects command frames until the answer to `seq` is there or `timeout` has passed
     /// (event-driven). Zero timeout: only what has already arrived.
-    pub fn wait_reply(&self, seq: u64, timeout: Duration) -> Reply {
+    pub fn wait_reply(&mut self, seq: u64, timeout: Duration) -> Reply {
         let end = Instant::now() + timeout;
         let mut reply = Reply {
             cmd: None,
@@ -1021,17 +1056,33 @@ impl RsuClient {
             other: 0,
             duplicates: 0,
         };
+        if seq > self.answered_top {
+            let shift = seq - self.answered_top;
+            self.answered = if shift >= 64 {
+                0
+            } else {
+                self.answered << shift
+            };
+            self.answered_top = seq;
+        }
         loop {
             while let Ok(Some(s)) = self.subscriber.receive() {
                 let c: CommandFrame = *s;
                 if c.flags & flags::STALE_INPUT != 0 {
                     reply.stale += 1;
-                } else if c.seq != seq {
-                    reply.other += 1;
-                } else if reply.cmd.is_some() {
+                    continue;
+                }
+                let k = self.answered_top.wrapping_sub(c.seq);
+                let bit = if k < 64 { 1u64 << k } else { 0 };
+                if bit != 0 && self.answered & bit != 0 {
                     reply.duplicates += 1;
-                } else {
+                    continue;
+                }
+                self.answered |= bit;
+                if c.seq == seq {
                     reply.cmd = Some(c);
+                } else {
+                    reply.other += 1;
                 }
             }
             let now = Instant::now();
@@ -1092,11 +1143,13 @@ mod tests {
         let mut a = RtAnswer {
             cmd: CommandFrame::EMPTY,
             late: false,
+            job: 0,
         };
         let r = w.tick(
             &RtJob {
                 frame,
                 deadline_ns: 2_000,
+                job: 1,
             },
             &mut a,
         );
@@ -1108,6 +1161,7 @@ mod tests {
             &RtJob {
                 frame,
                 deadline_ns: 2_000,
+                job: 1,
             },
             &mut a,
         );
@@ -1129,11 +1183,13 @@ mod tests {
         let mut a = RtAnswer {
             cmd: CommandFrame::EMPTY,
             late: false,
+            job: 0,
         };
         let r = w.tick(
             &RtJob {
                 frame,
                 deadline_ns: u64::MAX,
+                job: 1,
             },
             &mut a,
         );

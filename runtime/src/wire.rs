@@ -218,7 +218,8 @@ pub mod flags {
     /// The command is the documented fallback (comfortable braking, steering held), not the
     /// policy's.
     pub const FALLBACK: u32 = 1 << 0;
-    /// The safety filter replaced the policy's command by braking.
+    /// The safety filter replaced the command (the policy's, or a fallback's gentler braking) by
+    /// harder braking.
     pub const SAFETY_OVERRIDE: u32 = 1 << 1;
     /// The input was stale (no fresh frame within the allowed time).
     pub const STALE_INPUT: u32 = 1 << 2;

@@ -53,6 +53,7 @@ fn ten_thousand_rt_thread_ticks_allocate_nothing_and_answer_every_job_in_order()
             let job = RtJob {
                 frame,
                 deadline_ns: clock.now_ns() + 1_000_000_000,
+                job: i + 1,
             };
             assert!(jobs_tx.push(job).is_ok());
             rt.thread().unpark();
@@ -62,7 +63,11 @@ fn ten_thousand_rt_thread_ticks_allocate_nothing_and_answer_every_job_in_order()
                 }
                 std::thread::park_timeout(Duration::from_millis(10));
             };
-            assert_eq!(answer.cmd.seq, i + 1, "answers come in order");
+            assert_eq!(
+                (answer.cmd.seq, answer.job),
+                (i + 1, i + 1),
+                "answers come in order"
+            );
             assert!(!answer.late);
             let invalid = answer.cmd.flags & flags::INVALID_INPUT != 0;
             assert_eq!(invalid, matches!(i as usize % frames.len(), 9 | 13));
