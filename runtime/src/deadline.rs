@@ -215,6 +215,11 @@ impl DeadlineMonitor {
         self.budget_ns
     }
 
+    /// How long before the deadline the fallback is sent, ns.
+    pub fn guard_ns(&self) -> u64 {
+        self.guard_ns
+    }
+
     /// Whether the input is stale at `now_ns`: a frame came once, and none for 1.5 periods.
     pub fn is_stale(&self, now_ns: u64) -> bool {
         self.last_arrival

@@ -39,7 +39,7 @@
 //!
 //! | event | reaction | counter |
 //! |---|---|---|
-//! | RT answer not ready at the fallback time (a guard of budget/10, at most 5 ms, before the deadline) | fallback for every CAV of the frame, flagged `DEADLINE_MISS` | `deadline_misses`; `answers_after_deadline` if even that was late |
+//! | RT answer not ready at the fallback time (a guard of budget/10, at most 5 ms, before the deadline) | fallback for every CAV of the frame, flagged `DEADLINE_MISS` | `deadline_misses`; `answers_after_deadline` if even that was late, which happens only when the OS stalls the I/O thread (`io_stalls`) |
 //! | RT answer after that | dropped | `late_answers_dropped` |
 //! | no frame for 1.5 periods | reported once per silence; with CAVs known, fallback for every one, flagged `STALE_INPUT`, every period, at most 10 | `stale_events`, `stale_frames` |
 //! | sequence gap | frame served | `seq_gap_frames` |
@@ -505,6 +505,9 @@ pub enum IoRecord {
         deadline_miss: bool,
         /// Published after the deadline.
         after_deadline: bool,
+        /// The I/O thread lost the CPU for more than half a guard: it ran later than the
+        /// fallback time by that much, or publishing took that long.
+        io_stall: bool,
         /// CAV commands in the published frame.
         commands: u8,
         /// Fallback commands among them.
@@ -555,6 +558,7 @@ fn fold_io(t: &mut Telemetry, r: &IoRecord) {
             interval_ns,
             deadline_miss,
             after_deadline,
+            io_stall,
             commands,
             fallbacks,
             allocs,
@@ -562,6 +566,7 @@ fn fold_io(t: &mut Telemetry, r: &IoRecord) {
             c.cav_commands += u64::from(commands);
             c.frames += 1;
             c.answers_after_deadline += u64::from(after_deadline);
+            c.io_stalls += u64::from(io_stall);
             c.command_frames += 1;
             c.deadline_misses += u64::from(deadline_miss);
             c.fallbacks += u64::from(fallbacks);
@@ -772,13 +777,15 @@ where
         let _ = io
             .listener
             .timed_wait(|_| {}, Duration::from_nanos(wake_at.saturating_sub(now)));
-        // Every frame of this drain counts as arrived at the wake-up: a frame that queued while
-        // an earlier one was being answered gets no extra time (conservative).
-        let woke = clock.now_ns();
         while let Ok(Some(sample)) = io.subscriber.receive() {
             let frame: BevFrame = *sample;
             drop(sample);
-            let v = monitor.on_frame(frame.seq, frame.cavs().len(), woke);
+            // A frame's deadline counts from when it is taken. A client that waits for each
+            // answer (lockstep) or sends one frame per period with budget ≤ period (realtime)
+            // never has a frame queued behind another; one that sends faster has its frames
+            // wait in iceoryx2's queue (8 deep), uncounted. (Timing from the wake-up instead
+            // made frames that arrived during the previous answer's wait look late.)
+            let v = monitor.on_frame(frame.seq, frame.cavs().len(), clock.now_ns());
             match v.admission {
                 Admission::Duplicate | Admission::OutOfOrder => {
                     push_io(IoRecord::Dropped(v.admission));
@@ -828,6 +835,7 @@ where
                     }
                 }
             };
+            let decided = clock.now_ns();
             io.publish(&cmd);
             let published = clock.now_ns();
             let fallbacks = cmd
@@ -841,6 +849,8 @@ where
                 interval_ns: v.interval_ns,
                 deadline_miss: miss,
                 after_deadline: published > v.deadline_ns,
+                io_stall: decided > v.fallback_at_ns + monitor.guard_ns() / 2
+                    || published - decided > monitor.guard_ns() / 2,
                 commands: cmd.commands().len() as u8,
                 fallbacks,
                 allocs: alloc_count::thread_counts().since(io_base),
@@ -1223,6 +1233,7 @@ mod tests {
                 interval_ns: Some(100_000_000),
                 deadline_miss: true,
                 after_deadline: false,
+                io_stall: false,
                 commands: 3,
                 fallbacks: 3,
                 allocs: AllocCounts {

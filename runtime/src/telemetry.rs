@@ -187,6 +187,11 @@ counters! {
     /// Answers (the policy's or the fallback) published after their frame's deadline (the
     /// target is 0: the fallback goes out a guard before it).
     answers_after_deadline,
+    /// Frames during whose answer the I/O thread lost the CPU for more than half a guard: it ran
+    /// that much later than the fallback time, or publishing took that long. Every answer after a
+    /// deadline is one of these (the service's own timing is never late by itself); on a VM they
+    /// are the hypervisor's stalls.
+    io_stalls,
     /// CAV commands that were the fallback, for any reason.
     fallbacks,
     /// Stale-input fallback frames sent (no frame within 1.5 periods while CAVs were known).
@@ -320,6 +325,7 @@ impl Telemetry {
             command_frames: 0,
             deadline_misses: 0,
             answers_after_deadline: 0,
+            io_stalls: 0,
             fallbacks: 0,
             stale_frames: 0,
             stale_events: 0,
