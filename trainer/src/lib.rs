@@ -1,5 +1,9 @@
 //! Training of the RSU's role policies.
 //!
-//! Not built yet: the offline stage (inD reader, CQL + BC) arrives with issue 5 and the online
-//! stage (MAPPO) with issue 6. The crate exists so the workspace has its final shape.
+//! - [`ind`]: the reader of inD-format recordings (the real dataset, and hil_sim's synthetic
+//!   ones), the first step of the offline stage (issue 5).
+//!
+//! Still to come: transitions, CQL + BC (issue 5) and the online MAPPO stage (issue 6).
 #![warn(missing_docs)]
+
+pub mod ind;

@@ -1,0 +1,221 @@
+//! The inD reader on hil_sim's synthetic recordings (written by `hil_sim::dataset`, as
+//! `hil-sim dataset` does), and on each kind of bad data, which must be refused with the file,
+//! line and column named.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use hil_sim::config::SimConfig;
+use hil_sim::dataset::{write_recording, DatasetMeta};
+use hil_sim::episode::{self, Setup};
+use hil_sim::record::Recording;
+use trainer::ind::{self, IndClass, IndErrorKind};
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("trainer-ind-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Two minutes of cross4 traffic, recorded (the `hil-sim dataset` path).
+fn recording() -> Recording {
+    let setup = Setup::new(hil_sim::map::load("cross4").unwrap(), SimConfig::default());
+    let sched =
+        hil_sim::scenario::background(&setup.map, &setup.cfg, 120.0, episode::sub_seed(3, 1));
+    let mut world = hil_sim::world::World::new(
+        Arc::clone(&setup.map),
+        Arc::clone(&setup.info),
+        setup.cfg.clone(),
+        episode::sub_seed(3, 4),
+    );
+    world.load_schedule(sched);
+    world.record();
+    while world.t < 120.0 {
+        world.step(&[]);
+    }
+    Recording {
+        map: setup.map.name.clone(),
+        dt: setup.cfg.dt,
+        speed_limit: setup.map.speed_limit,
+        tracks: world.take_tracks(),
+        collision: None,
+    }
+}
+
+fn written(name: &str) -> (PathBuf, Recording) {
+    let dir = scratch(name);
+    let rec = recording();
+    write_recording(&dir, 7, &rec, &DatasetMeta::default()).unwrap();
+    (dir, rec)
+}
+
+#[test]
+fn a_synthetic_recording_reads_back_with_inds_conventions() {
+    let (dir, rec) = written("good");
+    assert_eq!(ind::recording_ids(&dir).unwrap(), vec![7]);
+    let r = ind::read_recording(&dir, 7).unwrap();
+    assert_eq!(r.meta.recording_id, 7);
+    assert_eq!(r.meta.frame_rate, 25.0);
+    assert!((r.meta.speed_limit - rec.speed_limit).abs() < 1e-9);
+    assert_eq!(r.tracks.len(), rec.tracks.len());
+    let peds = r
+        .tracks
+        .iter()
+        .filter(|t| t.meta.class == IndClass::Pedestrian)
+        .count();
+    assert!(peds > 0 && peds < r.tracks.len(), "a mix of classes");
+    for (t, src) in r.tracks.iter().zip(&rec.tracks) {
+        assert_eq!(t.meta.track_id, src.id);
+        assert_eq!(t.states.len() as u32, t.meta.num_frames);
+        assert!(t.states.windows(2).all(|w| w[1].frame == w[0].frame + 1));
+        // At a simulation sample's time the 25 Hz track passes through that sample: position
+        // and heading (degrees in the file, radians here).
+        for p in src.points.iter().step_by(7) {
+            let f = (p.t * 25.0).round();
+            if (f / 25.0 - p.t).abs() > 1e-9 {
+                continue; // not on a 25 Hz frame
+            }
+            let s = t.states.iter().find(|s| f64::from(s.frame) == f).unwrap();
+            assert!(
+                (s.x - p.x).abs() < 1e-3 && (s.y - p.y).abs() < 1e-3,
+                "{s:?} vs {p:?}"
+            );
+            let dh = (s.heading - p.heading).rem_euclid(std::f64::consts::TAU);
+            assert!(
+                !(1e-4..=std::f64::consts::TAU - 1e-4).contains(&dh),
+                "heading {s:?} vs {p:?}"
+            );
+            let v = (s.vx * s.vx + s.vy * s.vy).sqrt();
+            assert!((v - p.speed).abs() < 1e-3, "speed {v} vs {}", p.speed);
+        }
+    }
+}
+
+/// Rewrites one file of a good recording with `edit` and returns the reader's error.
+fn refused(name: &str, file: usize, edit: impl FnOnce(&mut Vec<String>)) -> ind::IndError {
+    let (dir, _) = written(name);
+    let path = ind::paths(&dir, 7)[file].clone();
+    let mut lines: Vec<String> = std::fs::read_to_string(&path)
+        .unwrap()
+        .lines()
+        .map(String::from)
+        .collect();
+    edit(&mut lines);
+    std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+    ind::read_recording(&dir, 7).unwrap_err()
+}
+
+fn col(lines: &[String], name: &str) -> usize {
+    lines[0].split(',').position(|c| c == name).unwrap()
+}
+
+fn set(lines: &mut [String], line: usize, column: usize, value: &str) {
+    let mut f: Vec<String> = lines[line - 1].split(',').map(String::from).collect();
+    f[column] = value.into();
+    lines[line - 1] = f.join(",");
+}
+
+fn ends(e: &ind::IndError, file: &Path) {
+    assert!(e.file.ends_with(file.file_name().unwrap()), "{e}");
+}
+
+const TRACKS: usize = 2;
+const TRACKS_META: usize = 1;
+const RECORDING_META: usize = 0;
+
+#[test]
+fn each_kind_of_bad_data_names_file_line_and_column() {
+    // A missing column.
+    let e = refused("missing", TRACKS, |l| {
+        l[0] = l[0].replace("xCenter", "xCentre")
+    });
+    assert_eq!((e.line, e.column), (1, Some("xCenter")));
+    assert_eq!(e.kind, IndErrorKind::MissingColumn);
+    ends(&e, Path::new("07_tracks.csv"));
+    assert!(e
+        .to_string()
+        .starts_with(&format!("{}:1: column xCenter", e.file.display())));
+
+    // An unparsable number, and NaN.
+    let e = refused("unparsable", TRACKS, |l| {
+        let c = col(l, "yCenter");
+        set(l, 5, c, "5x");
+    });
+    assert_eq!((e.line, e.column), (5, Some("yCenter")));
+    assert_eq!(e.kind, IndErrorKind::Unparsable("5x".into()));
+    let e = refused("nan", TRACKS, |l| {
+        let c = col(l, "xVelocity");
+        set(l, 9, c, "NaN");
+    });
+    assert_eq!(
+        (e.line, e.column, e.kind),
+        (9, Some("xVelocity"), IndErrorKind::NonFinite)
+    );
+
+    // Frames out of order within a track: swap two consecutive rows.
+    let e = refused("order", TRACKS, |l| l.swap(3, 4));
+    assert_eq!((e.line, e.column), (5, Some("frame")), "{e}");
+    assert!(
+        matches!(e.kind, IndErrorKind::FrameOutOfOrder { .. }),
+        "{e}"
+    );
+
+    // A track id without metadata: drop the first track's meta row.
+    let e = refused("nometa", TRACKS_META, |l| {
+        l.remove(1);
+    });
+    assert_eq!((e.line, e.column), (2, Some("trackId")), "{e}");
+    assert!(matches!(e.kind, IndErrorKind::TrackWithoutMeta(_)), "{e}");
+    ends(&e, Path::new("07_tracks.csv"));
+
+    // An unknown class, a duplicate track, a short row.
+    let e = refused("class", TRACKS_META, |l| {
+        let c = col(l, "class");
+        set(l, 3, c, "tram");
+    });
+    assert_eq!((e.line, e.column), (3, Some("class")));
+    assert_eq!(e.kind, IndErrorKind::UnknownClass("tram".into()));
+    let e = refused("dup", TRACKS_META, |l| {
+        let r = l[1].clone();
+        l.insert(2, r);
+    });
+    assert_eq!((e.line, e.column), (3, Some("trackId")));
+    assert!(matches!(e.kind, IndErrorKind::DuplicateTrack(_)));
+    let e = refused("short", TRACKS, |l| {
+        let n = l[6].rfind(',').unwrap();
+        l[6].truncate(n);
+    });
+    assert_eq!(e.line, 7);
+    assert!(matches!(e.kind, IndErrorKind::FieldCount { .. }), "{e}");
+
+    // A track's rows split, and a row count that disagrees with numFrames.
+    let e = refused("split", TRACKS, |l| {
+        let first = l.remove(1);
+        l.push(first);
+    });
+    assert!(matches!(e.kind, IndErrorKind::TrackSplit(_)), "{e}");
+    assert_eq!(e.column, Some("trackId"));
+    let e = refused("count", TRACKS_META, |l| {
+        let c = col(l, "numFrames");
+        let n: u32 = l[1].split(',').nth(c).unwrap().parse().unwrap();
+        set(l, 2, c, &(n + 1).to_string());
+    });
+    assert_eq!((e.line, e.column), (2, Some("numFrames")), "{e}");
+    assert!(matches!(e.kind, IndErrorKind::RowCount { .. }));
+    ends(&e, Path::new("07_tracksMeta.csv"));
+
+    // A bad frame rate, and a missing file.
+    let e = refused("rate", RECORDING_META, |l| {
+        let c = col(l, "frameRate");
+        set(l, 2, c, "0");
+    });
+    assert_eq!(
+        (e.line, e.column, e.kind),
+        (2, Some("frameRate"), IndErrorKind::BadFrameRate)
+    );
+    let dir = scratch("absent");
+    let e = ind::read_recording(&dir, 3).unwrap_err();
+    assert!(matches!(e.kind, IndErrorKind::Io(_)));
+    assert!(e.to_string().contains("03_recordingMeta.csv"), "{e}");
+}
