@@ -2,8 +2,11 @@
 //!
 //! - [`ind`]: the reader of inD-format recordings (the real dataset, and hil_sim's synthetic
 //!   ones), the first step of the offline stage (issue 5).
+//! - [`frames`]: tracks resampled to 10 Hz, vehicles' roles from their paths, and the BEV frames
+//!   the runtime's observation builder reads.
 //!
 //! Still to come: transitions, CQL + BC (issue 5) and the online MAPPO stage (issue 6).
 #![warn(missing_docs)]
 
+pub mod frames;
 pub mod ind;

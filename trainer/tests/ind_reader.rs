@@ -219,3 +219,83 @@ fn each_kind_of_bad_data_names_file_line_and_column() {
     assert!(matches!(e.kind, IndErrorKind::Io(_)));
     assert!(e.to_string().contains("03_recordingMeta.csv"), "{e}");
 }
+
+/// The roles [`trainer::frames::role_of`] gives the vehicles of a synthetic recording agree with
+/// the movements hil_sim drove them on; the BEV frames hold every road user present.
+#[test]
+fn roles_from_paths_match_the_simulated_movements_and_frames_hold_everyone() {
+    use std::collections::HashMap;
+    use trainer::frames;
+    let setup = Setup::new(hil_sim::map::load("cross4").unwrap(), SimConfig::default());
+    let sched =
+        hil_sim::scenario::background(&setup.map, &setup.cfg, 300.0, episode::sub_seed(5, 1));
+    let mut world = hil_sim::world::World::new(
+        Arc::clone(&setup.map),
+        Arc::clone(&setup.info),
+        setup.cfg.clone(),
+        episode::sub_seed(5, 4),
+    );
+    world.load_schedule(sched);
+    world.record();
+    let mut truth = HashMap::new();
+    while world.t < 300.0 {
+        world.step(&[]);
+        for v in &world.vehicles {
+            truth.insert(v.id, setup.map.movements[v.movement].turn.role());
+        }
+    }
+    let rec = Recording {
+        map: setup.map.name.clone(),
+        dt: setup.cfg.dt,
+        speed_limit: setup.map.speed_limit,
+        tracks: world.take_tracks(),
+        collision: None,
+    };
+    let dir = scratch("roles");
+    write_recording(&dir, 9, &rec, &DatasetMeta::default()).unwrap();
+    let r = ind::read_recording(&dir, 9).unwrap();
+    // Vehicles that drove their whole path (entered at an arm's start and left at one's end).
+    let (mut right, mut none, mut wrong) = (0, 0, Vec::new());
+    for t in r.tracks.iter().filter(|t| t.meta.class.is_vehicle()) {
+        let Some(&want) = truth.get(&t.meta.track_id) else {
+            continue;
+        };
+        let done = t.states.last().unwrap().frame + 1 < (300.0 * 25.0) as u32;
+        if !done {
+            continue;
+        }
+        match frames::role_of(t) {
+            Some(got) if got == want => right += 1,
+            Some(got) => wrong.push((t.meta.track_id, want, got)),
+            None => none += 1,
+        }
+    }
+    assert!(right >= 30, "{right} vehicles labelled");
+    assert!(wrong.is_empty(), "mislabelled: {wrong:?}");
+    assert!(none * 20 <= right, "{none} without a role against {right}");
+
+    let fs = frames::bev_frames(&r, 0.1, setup.map.id, [0.0, 0.0]);
+    assert!(fs.len() > 2_900, "{} frames for 300 s", fs.len());
+    for (i, f) in fs.iter().enumerate().step_by(97) {
+        assert_eq!(f.seq, i as u64 + 1);
+        let t = f.stamp_ns as f64 / 1e9;
+        let alive = r
+            .tracks
+            .iter()
+            .filter(|tr| {
+                let a = f64::from(tr.states[0].frame) / 25.0;
+                let b = f64::from(tr.states.last().unwrap().frame) / 25.0;
+                a <= t + 1e-9 && t <= b + 1e-9
+            })
+            .count();
+        assert_eq!(
+            f.objects().len(),
+            alive.min(runtime::wire::MAX_OBJECTS),
+            "frame {i}"
+        );
+        assert!(f
+            .objects()
+            .iter()
+            .all(|o| o.length > 0.0 && o.quality == 1.0));
+    }
+}
