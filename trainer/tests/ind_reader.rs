@@ -2,6 +2,7 @@
 //! `hil-sim dataset` does), and on each kind of bad data, which must be refused with the file,
 //! line and column named.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -10,6 +11,7 @@ use hil_sim::dataset::{write_recording, DatasetMeta};
 use hil_sim::episode::{self, Setup};
 use hil_sim::record::Recording;
 use trainer::ind::{self, IndClass, IndErrorKind};
+use weights::Role;
 
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("trainer-ind-{}-{name}", std::process::id()));
@@ -18,29 +20,39 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
-/// Two minutes of cross4 traffic, recorded (the `hil-sim dataset` path).
-fn recording() -> Recording {
+/// `secs` of cross4 traffic from `seed`, recorded (the `hil-sim dataset` path), with the role
+/// of every vehicle's movement.
+fn simulate(secs: f64, seed: u64) -> (Recording, HashMap<u32, Role>) {
     let setup = Setup::new(hil_sim::map::load("cross4").unwrap(), SimConfig::default());
     let sched =
-        hil_sim::scenario::background(&setup.map, &setup.cfg, 120.0, episode::sub_seed(3, 1));
+        hil_sim::scenario::background(&setup.map, &setup.cfg, secs, episode::sub_seed(seed, 1));
     let mut world = hil_sim::world::World::new(
         Arc::clone(&setup.map),
         Arc::clone(&setup.info),
         setup.cfg.clone(),
-        episode::sub_seed(3, 4),
+        episode::sub_seed(seed, 4),
     );
     world.load_schedule(sched);
     world.record();
-    while world.t < 120.0 {
+    let mut truth = HashMap::new();
+    while world.t < secs {
         world.step(&[]);
+        for v in &world.vehicles {
+            truth.insert(v.id, setup.map.movements[v.movement].turn.role());
+        }
     }
-    Recording {
+    let rec = Recording {
         map: setup.map.name.clone(),
         dt: setup.cfg.dt,
         speed_limit: setup.map.speed_limit,
         tracks: world.take_tracks(),
         collision: None,
-    }
+    };
+    (rec, truth)
+}
+
+fn recording() -> Recording {
+    simulate(120.0, 3).0
 }
 
 fn written(name: &str) -> (PathBuf, Recording) {
@@ -224,33 +236,9 @@ fn each_kind_of_bad_data_names_file_line_and_column() {
 /// the movements hil_sim drove them on; the BEV frames hold every road user present.
 #[test]
 fn roles_from_paths_match_the_simulated_movements_and_frames_hold_everyone() {
-    use std::collections::HashMap;
     use trainer::frames;
-    let setup = Setup::new(hil_sim::map::load("cross4").unwrap(), SimConfig::default());
-    let sched =
-        hil_sim::scenario::background(&setup.map, &setup.cfg, 300.0, episode::sub_seed(5, 1));
-    let mut world = hil_sim::world::World::new(
-        Arc::clone(&setup.map),
-        Arc::clone(&setup.info),
-        setup.cfg.clone(),
-        episode::sub_seed(5, 4),
-    );
-    world.load_schedule(sched);
-    world.record();
-    let mut truth = HashMap::new();
-    while world.t < 300.0 {
-        world.step(&[]);
-        for v in &world.vehicles {
-            truth.insert(v.id, setup.map.movements[v.movement].turn.role());
-        }
-    }
-    let rec = Recording {
-        map: setup.map.name.clone(),
-        dt: setup.cfg.dt,
-        speed_limit: setup.map.speed_limit,
-        tracks: world.take_tracks(),
-        collision: None,
-    };
+    let (rec, truth) = simulate(300.0, 5);
+    let map_id = hil_sim::map::load("cross4").unwrap().id;
     let dir = scratch("roles");
     write_recording(&dir, 9, &rec, &DatasetMeta::default()).unwrap();
     let r = ind::read_recording(&dir, 9).unwrap();
@@ -274,7 +262,7 @@ fn roles_from_paths_match_the_simulated_movements_and_frames_hold_everyone() {
     assert!(wrong.is_empty(), "mislabelled: {wrong:?}");
     assert!(none * 20 <= right, "{none} without a role against {right}");
 
-    let fs = frames::bev_frames(&r, 0.1, setup.map.id, [0.0, 0.0]);
+    let fs = frames::bev_frames(&r, 0.1, map_id, [0.0, 0.0]);
     assert!(fs.len() > 2_900, "{} frames for 300 s", fs.len());
     for (i, f) in fs.iter().enumerate().step_by(97) {
         assert_eq!(f.seq, i as u64 + 1);
