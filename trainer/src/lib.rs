@@ -4,9 +4,12 @@
 //!   ones), the first step of the offline stage (issue 5).
 //! - [`frames`]: tracks resampled to 10 Hz, vehicles' roles from their paths, and the BEV frames
 //!   the runtime's observation builder reads.
+//! - [`transitions`]: actions estimated from consecutive states, the route a track follows, and
+//!   its observations built with the runtime's builder.
 //!
 //! Still to come: transitions, CQL + BC (issue 5) and the online MAPPO stage (issue 6).
 #![warn(missing_docs)]
 
 pub mod frames;
 pub mod ind;
+pub mod transitions;

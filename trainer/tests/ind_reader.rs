@@ -22,7 +22,7 @@ fn scratch(name: &str) -> PathBuf {
 
 /// `secs` of cross4 traffic from `seed`, recorded (the `hil-sim dataset` path), with the role
 /// of every vehicle's movement.
-fn simulate(secs: f64, seed: u64) -> (Recording, HashMap<u32, Role>) {
+fn simulate(secs: f64, seed: u64) -> (Recording, HashMap<u32, (Role, u8, u8)>) {
     let setup = Setup::new(hil_sim::map::load("cross4").unwrap(), SimConfig::default());
     let sched =
         hil_sim::scenario::background(&setup.map, &setup.cfg, secs, episode::sub_seed(seed, 1));
@@ -38,7 +38,8 @@ fn simulate(secs: f64, seed: u64) -> (Recording, HashMap<u32, Role>) {
     while world.t < secs {
         world.step(&[]);
         for v in &world.vehicles {
-            truth.insert(v.id, setup.map.movements[v.movement].turn.role());
+            let m = &setup.map.movements[v.movement];
+            truth.insert(v.id, (m.turn.role(), m.entry, m.exit));
         }
     }
     let rec = Recording {
@@ -245,7 +246,7 @@ fn roles_from_paths_match_the_simulated_movements_and_frames_hold_everyone() {
     // Vehicles that drove their whole path (entered at an arm's start and left at one's end).
     let (mut right, mut none, mut wrong) = (0, 0, Vec::new());
     for t in r.tracks.iter().filter(|t| t.meta.class.is_vehicle()) {
-        let Some(&want) = truth.get(&t.meta.track_id) else {
+        let Some(&(want, _, _)) = truth.get(&t.meta.track_id) else {
             continue;
         };
         let done = t.states.last().unwrap().frame + 1 < (300.0 * 25.0) as u32;
@@ -286,4 +287,89 @@ fn roles_from_paths_match_the_simulated_movements_and_frames_hold_everyone() {
             .iter()
             .all(|o| o.length > 0.0 && o.quality == 1.0));
     }
+}
+
+/// Actions estimated from a synthetic recording's 10 Hz states agree with what the simulated
+/// drivers did; each vehicle is matched to the route it drove; its observations, built by the
+/// runtime's builder, are finite.
+#[test]
+fn actions_routes_and_observations_from_a_synthetic_recording() {
+    use trainer::{frames, transitions};
+    let (rec, truth) = simulate(180.0, 8);
+    let map = hil_sim::map::load("cross4").unwrap();
+    let routes = map.route_map().unwrap();
+    let dir = scratch("transitions");
+    write_recording(&dir, 4, &rec, &DatasetMeta::default()).unwrap();
+    let r = ind::read_recording(&dir, 4).unwrap();
+    let fs = frames::bev_frames(&r, 0.1, map.id, [0.0, 0.0]);
+    let k0 = fs[0].stamp_ns as f64 / 1e8;
+    let (mut matched, mut tracks, mut errs, mut obs_ok, mut obs_n) = (0, 0, Vec::new(), 0, 0);
+    for (t, src) in r.tracks.iter().zip(&rec.tracks) {
+        let Some(&(role, entry, exit)) = truth.get(&t.meta.track_id) else {
+            continue;
+        };
+        let states: Vec<_> = frames::resample(t, 25.0, 0.1).into_iter().collect();
+        if states.len() < 30 {
+            continue;
+        }
+        let only: Vec<_> = states.iter().map(|p| p.1).collect();
+        let got = transitions::match_route(&routes, &only).map(|g| (g.0, g.1));
+        // A track that drove its whole path is matched to its route; one cut off by the end of
+        // the recording may be undecided, but is never matched to another route.
+        let complete = t.states.last().unwrap().frame + 1 < (180.0 * 25.0) as u32;
+        if complete {
+            tracks += 1;
+            matched += usize::from(got == Some((entry, exit)));
+        } else {
+            assert!(got.is_none() || got == Some((entry, exit)), "{got:?}");
+        }
+        let (steer, act) =
+            transitions::estimate_actions(&only, 0.1, 2.8, &transitions::ActionLimits::default());
+        // The simulation's own acceleration at the same times (one sample per 0.1 s step).
+        for (k, a) in act.iter().enumerate() {
+            let t1 = (states[k].0 + 1) as f64 * 0.1;
+            if let Some(p) = src.points.iter().find(|p| (p.t - t1).abs() < 1e-6) {
+                if p.accel > -5.9 && p.accel < 2.9 {
+                    errs.push((a[0] - p.accel).abs());
+                }
+            }
+        }
+        let first = (states[0].0 as f64 - k0).round() as usize;
+        for o in transitions::observations(
+            &fs,
+            first,
+            &steer,
+            t.meta.track_id,
+            (entry, exit),
+            role,
+            &routes,
+        ) {
+            obs_n += 1;
+            if let Some(o) = o {
+                assert!(o.values.iter().all(|v| v.is_finite()));
+                obs_ok += 1;
+            }
+        }
+    }
+    assert!(tracks > 20, "{tracks} vehicle tracks");
+    assert_eq!(
+        matched, tracks,
+        "every vehicle matched to the route it drove"
+    );
+    errs.sort_by(f64::total_cmp);
+    let median = errs[errs.len() / 2];
+    let p95 = errs[errs.len() * 95 / 100];
+    eprintln!(
+        "{matched} of {tracks} complete tracks matched; acceleration error median {median:.4}, \
+         p95 {p95:.4} m/s² over {} steps; {obs_ok} of {obs_n} observations built",
+        errs.len()
+    );
+    assert!(
+        median < 0.05 && p95 < 0.5,
+        "acceleration error median {median}, p95 {p95} m/s²"
+    );
+    assert!(
+        obs_ok * 10 >= obs_n * 9,
+        "{obs_ok} of {obs_n} observations built"
+    );
 }
