@@ -4,6 +4,8 @@
 //!   ones), the first step of the offline stage (issue 5).
 //! - [`frames`]: tracks resampled to 10 Hz, vehicles' roles from their paths, and the BEV frames
 //!   the runtime's observation builder reads.
+//! - [`nn`]: the layer library on `ndarray` (Linear, ReLU, tanh, MSE, Huber, Adam so far), each
+//!   layer with its backward pass and a finite-difference gradient test.
 //! - [`transitions`]: actions estimated from consecutive states, the route a track follows, and
 //!   its observations built with the runtime's builder.
 //!
@@ -12,4 +14,5 @@
 
 pub mod frames;
 pub mod ind;
+pub mod nn;
 pub mod transitions;

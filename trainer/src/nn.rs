@@ -1,0 +1,421 @@
+//! The trainer's layer library on `ndarray` (DESIGN.md, "Trainer networks"): each layer has a
+//! forward pass and a backward pass that returns the input gradient too (the actor's loss is
+//! differentiated through the critic), and a finite-difference gradient test.
+//!
+//! Generic over the float type ([`Real`]): training runs in `f32`, the gradient tests in `f64`,
+//! where central differences are accurate to ~1e-8. Parameters live in one flat buffer per
+//! network ([`Params`]); a layer holds offsets into it, so exporting to a weight file is a copy
+//! and the optimiser ([`Adam`]) steps over one slice.
+//!
+//! This first part: [`Linear`], ReLU, tanh, MSE and Huber losses, Adam. Still to come (issue 5):
+//! LayerNorm, masked multi-head self-attention, softmax / logsumexp, Gaussian log-probability and
+//! entropy.
+
+use ndarray::{Array1, Array2, ArrayView1, ArrayView2, Axis};
+use num_traits::Float;
+
+/// A float the layers run in (`f32` for training, `f64` for gradient checks).
+pub trait Real:
+    Float
+    + ndarray::LinalgScalar
+    + ndarray::ScalarOperand
+    + core::ops::AddAssign
+    + core::ops::SubAssign
+    + core::fmt::Debug
+    + 'static
+{
+}
+impl<T> Real for T where
+    T: Float
+        + ndarray::LinalgScalar
+        + ndarray::ScalarOperand
+        + core::ops::AddAssign
+        + core::ops::SubAssign
+        + core::fmt::Debug
+        + 'static
+{
+}
+
+fn real<F: Real>(x: f64) -> F {
+    F::from(x).expect("a float constant")
+}
+
+/// A network's parameters and their gradients, each one flat buffer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Params<F> {
+    /// The values.
+    pub data: Vec<F>,
+    /// Accumulated gradients (same layout).
+    pub grad: Vec<F>,
+}
+
+impl<F: Real> Params<F> {
+    /// No parameters yet.
+    pub fn new() -> Params<F> {
+        Params {
+            data: Vec::new(),
+            grad: Vec::new(),
+        }
+    }
+
+    /// Appends `n` parameters with `init(i)` as values; returns their offset.
+    pub fn alloc(&mut self, n: usize, mut init: impl FnMut(usize) -> F) -> usize {
+        let at = self.data.len();
+        self.data.extend((0..n).map(&mut init));
+        self.grad.resize(self.data.len(), F::zero());
+        at
+    }
+
+    /// Sets every gradient to zero.
+    pub fn zero_grad(&mut self) {
+        self.grad.iter_mut().for_each(|g| *g = F::zero());
+    }
+
+    /// Clips the gradient's global L2 norm to `max_norm`; returns the norm before clipping.
+    pub fn clip_grad_norm(&mut self, max_norm: F) -> F {
+        let norm = self.grad.iter().fold(F::zero(), |s, &g| s + g * g).sqrt();
+        if norm > max_norm && norm > F::zero() {
+            let k = max_norm / norm;
+            self.grad.iter_mut().for_each(|g| *g = *g * k);
+        }
+        norm
+    }
+}
+
+impl<F: Real> Default for Params<F> {
+    fn default() -> Self {
+        Params::new()
+    }
+}
+
+/// A fully connected layer `y = x Wᵀ + b` over a batch (rows), with `W` of shape
+/// `[out, in]` stored row-major in the parameter buffer, then `b`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Linear {
+    /// Input width.
+    pub inputs: usize,
+    /// Output width.
+    pub outputs: usize,
+    /// Offset of `W` in the buffer (`b` follows it).
+    pub offset: usize,
+}
+
+impl Linear {
+    /// A layer in `params`, weights and biases uniform in `±1/√inputs` (PyTorch's default)
+    /// from `uniform` (a source of numbers in `[0, 1)`).
+    pub fn new<F: Real>(
+        params: &mut Params<F>,
+        inputs: usize,
+        outputs: usize,
+        mut uniform: impl FnMut() -> f64,
+    ) -> Linear {
+        let bound = 1.0 / (inputs.max(1) as f64).sqrt();
+        let offset = params.alloc(outputs * inputs + outputs, |_| {
+            real((2.0 * uniform() - 1.0) * bound)
+        });
+        Linear {
+            inputs,
+            outputs,
+            offset,
+        }
+    }
+
+    /// Number of parameters.
+    pub fn len(&self) -> usize {
+        self.outputs * self.inputs + self.outputs
+    }
+
+    /// Whether the layer has no parameters (never, for a real layer).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn w<'a, F: Real>(&self, p: &'a [F]) -> ArrayView2<'a, F> {
+        ArrayView2::from_shape(
+            (self.outputs, self.inputs),
+            &p[self.offset..self.offset + self.outputs * self.inputs],
+        )
+        .expect("the layer's weights fit its buffer")
+    }
+
+    fn b<'a, F: Real>(&self, p: &'a [F]) -> ArrayView1<'a, F> {
+        let at = self.offset + self.outputs * self.inputs;
+        ArrayView1::from(&p[at..at + self.outputs])
+    }
+
+    /// `y = x Wᵀ + b` for a batch `x` of shape `[n, inputs]`.
+    pub fn forward<F: Real>(&self, params: &Params<F>, x: ArrayView2<'_, F>) -> Array2<F> {
+        let mut y = x.dot(&self.w(&params.data).t());
+        y += &self.b(&params.data);
+        y
+    }
+
+    /// Given the input `x` and the loss gradient `dy` of the output, adds `dL/dW` and `dL/db`
+    /// to the buffer's gradients and returns `dL/dx`.
+    pub fn backward<F: Real>(
+        &self,
+        params: &mut Params<F>,
+        x: ArrayView2<'_, F>,
+        dy: ArrayView2<'_, F>,
+    ) -> Array2<F> {
+        let dw = dy.t().dot(&x);
+        let db = dy.sum_axis(Axis(0));
+        let (o, i) = (self.outputs, self.inputs);
+        let g = &mut params.grad[self.offset..self.offset + o * i + o];
+        for (gi, d) in g.iter_mut().zip(dw.iter().chain(db.iter())) {
+            *gi += *d;
+        }
+        dy.dot(&self.w(&params.data))
+    }
+}
+
+/// ReLU.
+pub fn relu<F: Real>(x: &Array2<F>) -> Array2<F> {
+    x.mapv(|v| v.max(F::zero()))
+}
+
+/// ReLU's backward: `dy` where the input was positive, else 0.
+pub fn relu_backward<F: Real>(x: &Array2<F>, dy: ArrayView2<'_, F>) -> Array2<F> {
+    let mut dx = dy.to_owned();
+    dx.zip_mut_with(x, |d, &v| {
+        if v <= F::zero() {
+            *d = F::zero();
+        }
+    });
+    dx
+}
+
+/// tanh.
+pub fn tanh<F: Real>(x: &Array2<F>) -> Array2<F> {
+    x.mapv(F::tanh)
+}
+
+/// tanh's backward from its output `y`: `dy · (1 − y²)`.
+pub fn tanh_backward<F: Real>(y: &Array2<F>, dy: ArrayView2<'_, F>) -> Array2<F> {
+    let mut dx = dy.to_owned();
+    dx.zip_mut_with(y, |d, &t| *d = *d * (F::one() - t * t));
+    dx
+}
+
+/// Mean squared error over every element, and its gradient with respect to `pred`.
+pub fn mse<F: Real>(pred: &Array2<F>, target: ArrayView2<'_, F>) -> (F, Array2<F>) {
+    let n = real::<F>(pred.len().max(1) as f64);
+    let diff = pred - &target;
+    let loss = diff.iter().fold(F::zero(), |s, &d| s + d * d) / n;
+    let grad = diff.mapv(|d| real::<F>(2.0) * d / n);
+    (loss, grad)
+}
+
+/// Huber loss (quadratic within `delta`, linear beyond), mean over elements, and its gradient.
+pub fn huber<F: Real>(pred: &Array2<F>, target: ArrayView2<'_, F>, delta: F) -> (F, Array2<F>) {
+    let n = real::<F>(pred.len().max(1) as f64);
+    let half = real::<F>(0.5);
+    let diff = pred - &target;
+    let loss = diff.iter().fold(F::zero(), |s, &d| {
+        let a = d.abs();
+        s + if a <= delta {
+            half * d * d
+        } else {
+            delta * (a - half * delta)
+        }
+    }) / n;
+    let grad = diff.mapv(|d| d.max(-delta).min(delta) / n);
+    (loss, grad)
+}
+
+/// Adam (Kingma & Ba 2015) over a whole parameter buffer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Adam<F> {
+    /// Learning rate.
+    pub lr: F,
+    /// First-moment decay.
+    pub beta1: F,
+    /// Second-moment decay.
+    pub beta2: F,
+    /// Denominator floor.
+    pub eps: F,
+    m: Vec<F>,
+    v: Vec<F>,
+    t: i32,
+}
+
+impl<F: Real> Adam<F> {
+    /// Adam with learning rate `lr` and the usual β₁ 0.9, β₂ 0.999, ε 1e-8.
+    pub fn new(lr: F) -> Adam<F> {
+        Adam {
+            lr,
+            beta1: real(0.9),
+            beta2: real(0.999),
+            eps: real(1e-8),
+            m: Vec::new(),
+            v: Vec::new(),
+            t: 0,
+        }
+    }
+
+    /// One step on `params` from their accumulated gradients.
+    pub fn step(&mut self, params: &mut Params<F>) {
+        let n = params.data.len();
+        self.m.resize(n, F::zero());
+        self.v.resize(n, F::zero());
+        self.t += 1;
+        let c1 = F::one() - self.beta1.powi(self.t);
+        let c2 = F::one() - self.beta2.powi(self.t);
+        for i in 0..n {
+            let g = params.grad[i];
+            self.m[i] = self.beta1 * self.m[i] + (F::one() - self.beta1) * g;
+            self.v[i] = self.beta2 * self.v[i] + (F::one() - self.beta2) * g * g;
+            let mh = self.m[i] / c1;
+            let vh = self.v[i] / c2;
+            params.data[i] -= self.lr * mh / (vh.sqrt() + self.eps);
+        }
+    }
+}
+
+/// A batch as a 2-D array from rows.
+pub fn batch<F: Real>(rows: &[Vec<F>]) -> Array2<F> {
+    let n = rows.len();
+    let d = rows.first().map_or(0, Vec::len);
+    Array2::from_shape_fn((n, d), |(i, j)| rows[i][j])
+}
+
+/// A 1-D array, for convenience in tests and callers.
+pub fn vector<F: Real>(v: &[F]) -> Array1<F> {
+    Array1::from(v.to_vec())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use runtime::rng::Rng;
+
+    /// A two-layer network `tanh(relu(x W1ᵀ + b1) W2ᵀ + b2)` and its MSE against `target`.
+    struct Net {
+        l1: Linear,
+        l2: Linear,
+    }
+
+    impl Net {
+        fn loss(&self, p: &Params<f64>, x: &Array2<f64>, target: &Array2<f64>) -> f64 {
+            let h = relu(&self.l1.forward(p, x.view()));
+            let y = tanh(&self.l2.forward(p, h.view()));
+            mse(&y, target.view()).0
+        }
+
+        /// Loss, with parameter gradients accumulated and the input gradient returned.
+        fn backward(
+            &self,
+            p: &mut Params<f64>,
+            x: &Array2<f64>,
+            target: &Array2<f64>,
+        ) -> (f64, Array2<f64>) {
+            let z1 = self.l1.forward(p, x.view());
+            let h = relu(&z1);
+            let y = tanh(&self.l2.forward(p, h.view()));
+            let (loss, dy) = mse(&y, target.view());
+            let dz2 = tanh_backward(&y, dy.view());
+            let dh = self.l2.backward(p, h.view(), dz2.view());
+            let dz1 = relu_backward(&z1, dh.view());
+            (loss, self.l1.backward(p, x.view(), dz1.view()))
+        }
+    }
+
+    fn setup(seed: u64) -> (Net, Params<f64>, Array2<f64>, Array2<f64>) {
+        let mut rng = Rng::new(seed);
+        let mut p = Params::new();
+        let l1 = Linear::new(&mut p, 5, 7, || rng.uniform());
+        let l2 = Linear::new(&mut p, 7, 3, || rng.uniform());
+        let x = Array2::from_shape_fn((4, 5), |_| rng.range(-2.0, 2.0));
+        let t = Array2::from_shape_fn((4, 3), |_| rng.range(-0.9, 0.9));
+        (Net { l1, l2 }, p, x, t)
+    }
+
+    #[test]
+    fn parameter_and_input_gradients_match_central_differences() {
+        for seed in 1..6 {
+            let (net, mut p, x, t) = setup(seed);
+            p.zero_grad();
+            let (loss, dx) = net.backward(&mut p, &x, &t);
+            assert!((loss - net.loss(&p, &x, &t)).abs() < 1e-12);
+            let h = 1e-6;
+            for i in 0..p.data.len() {
+                let mut q = p.clone();
+                q.data[i] += h;
+                let up = net.loss(&q, &x, &t);
+                q.data[i] -= 2.0 * h;
+                let down = net.loss(&q, &x, &t);
+                let fd = (up - down) / (2.0 * h);
+                assert!(
+                    (fd - p.grad[i]).abs() < 1e-7 + 1e-5 * fd.abs(),
+                    "param {i}: {fd} vs {}",
+                    p.grad[i]
+                );
+            }
+            for ((r, c), &g) in dx.indexed_iter() {
+                let mut xp = x.clone();
+                xp[[r, c]] += h;
+                let up = net.loss(&p, &xp, &t);
+                xp[[r, c]] -= 2.0 * h;
+                let down = net.loss(&p, &xp, &t);
+                let fd = (up - down) / (2.0 * h);
+                assert!(
+                    (fd - g).abs() < 1e-7 + 1e-5 * fd.abs(),
+                    "input {r},{c}: {fd} vs {g}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn huber_gradient_matches_differences_on_both_sides_of_delta() {
+        let pred = batch(&[vec![0.3, -2.5, 4.0], vec![0.0, 1.2, -0.4]]);
+        let target = batch(&[vec![0.0, 0.0, 0.0], vec![0.5, -1.0, 0.1]]);
+        let (_, g) = huber(&pred, target.view(), 1.0);
+        let h = 1e-6;
+        for ((r, c), &gi) in g.indexed_iter() {
+            let mut a = pred.clone();
+            a[[r, c]] += h;
+            let up = huber(&a, target.view(), 1.0).0;
+            a[[r, c]] -= 2.0 * h;
+            let down = huber(&a, target.view(), 1.0).0;
+            assert!(((up - down) / (2.0 * h) - gi).abs() < 1e-8);
+        }
+        assert!(
+            (huber(&batch(&[vec![3.0]]), batch(&[vec![0.0]]).view(), 1.0).0 - 2.5).abs() < 1e-12
+        );
+    }
+
+    #[test]
+    fn adam_fits_a_small_regression_and_clipping_bounds_the_norm() {
+        let (net, mut p, x, t) = setup(9);
+        let start = net.loss(&p, &x, &t);
+        let mut opt = Adam::new(1e-2);
+        for _ in 0..500 {
+            p.zero_grad();
+            net.backward(&mut p, &x, &t);
+            opt.step(&mut p);
+        }
+        let end = net.loss(&p, &x, &t);
+        assert!(end < start * 0.01, "{start} -> {end}");
+        p.grad
+            .iter_mut()
+            .enumerate()
+            .for_each(|(i, g)| *g = i as f64);
+        let before = p.clip_grad_norm(1.0);
+        assert!(before > 1.0);
+        let after = p.grad.iter().map(|g| g * g).sum::<f64>().sqrt();
+        assert!((after - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_same_code_runs_in_f32() {
+        let mut rng = Rng::new(3);
+        let mut p: Params<f32> = Params::new();
+        let l = Linear::new(&mut p, 3, 2, || rng.uniform());
+        let x = batch(&[vec![1.0f32, 2.0, 3.0]]);
+        let y = l.forward(&p, x.view());
+        let dx = l.backward(&mut p, x.view(), batch(&[vec![1.0f32, 0.0]]).view());
+        assert_eq!((y.dim(), dx.dim(), p.data.len()), ((1, 2), (1, 3), l.len()));
+        assert_eq!(vector(&[1.0f32]).len(), 1);
+    }
+}
