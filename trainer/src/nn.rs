@@ -7,9 +7,9 @@
 //! network ([`Params`]); a layer holds offsets into it, so exporting to a weight file is a copy
 //! and the optimiser ([`Adam`]) steps over one slice.
 //!
-//! This first part: [`Linear`], ReLU, tanh, MSE and Huber losses, Adam. Still to come (issue 5):
-//! LayerNorm, masked multi-head self-attention, softmax / logsumexp, Gaussian log-probability and
-//! entropy.
+//! So far: [`Linear`], ReLU, tanh, MSE and Huber losses, [`logsumexp`] and [`softmax`],
+//! the diagonal Gaussian's log-probability and entropy, Adam. Still to come (issue 5): LayerNorm
+//! and masked multi-head self-attention.
 
 use ndarray::{Array1, Array2, ArrayView1, ArrayView2, Axis};
 use num_traits::Float;
@@ -272,6 +272,88 @@ impl<F: Real> Adam<F> {
     }
 }
 
+/// Row-wise log-sum-exp `log Σⱼ exp(x[i, j])`, computed stably (shifted by each row's maximum);
+/// CQL's regulariser (paper eq. 5) takes it over sampled actions' Q-values.
+pub fn logsumexp<F: Real>(x: &Array2<F>) -> Array1<F> {
+    x.rows()
+        .into_iter()
+        .map(|r| {
+            let m = r.fold(F::neg_infinity(), |a, &b| a.max(b));
+            if m == F::neg_infinity() {
+                return m;
+            }
+            m + r.fold(F::zero(), |s, &v| s + (v - m).exp()).ln()
+        })
+        .collect()
+}
+
+/// Row-wise softmax (stable).
+pub fn softmax<F: Real>(x: &Array2<F>) -> Array2<F> {
+    let lse = logsumexp(x);
+    let mut y = x.clone();
+    for (mut row, &l) in y.rows_mut().into_iter().zip(lse.iter()) {
+        row.mapv_inplace(|v| (v - l).exp());
+    }
+    y
+}
+
+/// Backward of [`logsumexp`]: `d lse_i / d x_ij = softmax(x)_ij`, times the upstream `dl`.
+pub fn logsumexp_backward<F: Real>(x: &Array2<F>, dl: ArrayView1<'_, F>) -> Array2<F> {
+    let mut g = softmax(x);
+    for (mut row, &d) in g.rows_mut().into_iter().zip(dl.iter()) {
+        row.mapv_inplace(|v| v * d);
+    }
+    g
+}
+
+/// Backward of [`softmax`] from its output `y`: `dx = y ⊙ (dy − Σⱼ dy ⊙ y)` per row.
+pub fn softmax_backward<F: Real>(y: &Array2<F>, dy: ArrayView2<'_, F>) -> Array2<F> {
+    let mut dx = Array2::zeros(y.raw_dim());
+    for ((mut out, yr), dr) in dx.rows_mut().into_iter().zip(y.rows()).zip(dy.rows()) {
+        let dot = yr
+            .iter()
+            .zip(dr.iter())
+            .fold(F::zero(), |s, (&a, &b)| s + a * b);
+        for ((o, &a), &b) in out.iter_mut().zip(yr.iter()).zip(dr.iter()) {
+            *o = a * (b - dot);
+        }
+    }
+    dx
+}
+
+/// Log-density of a diagonal Gaussian, per row: `Σⱼ −½((a−μ)/σ)² − log σ − ½ log 2π`, with
+/// `log_std` per action dimension (MAPPO's learned log-std). Returns the log-probabilities and
+/// their gradients with respect to `mean` (per element) and `log_std` (summed over rows).
+pub fn gaussian_log_prob<F: Real>(
+    action: ArrayView2<'_, F>,
+    mean: ArrayView2<'_, F>,
+    log_std: ArrayView1<'_, F>,
+) -> (Array1<F>, Array2<F>, Array1<F>) {
+    let half_log_2pi = real::<F>(0.5 * (2.0 * std::f64::consts::PI).ln());
+    let half = real::<F>(0.5);
+    let (n, d) = mean.dim();
+    let mut lp = Array1::zeros(n);
+    let mut d_mean = Array2::zeros((n, d));
+    let mut d_log_std = Array1::zeros(d);
+    for i in 0..n {
+        for j in 0..d {
+            let s = log_std[j].exp();
+            let z = (action[[i, j]] - mean[[i, j]]) / s;
+            lp[i] -= half * z * z + log_std[j] + half_log_2pi;
+            d_mean[[i, j]] = z / s;
+            d_log_std[j] += z * z - F::one();
+        }
+    }
+    (lp, d_mean, d_log_std)
+}
+
+/// Entropy of a diagonal Gaussian, `Σⱼ log σⱼ + ½ log 2πe`; its gradient with respect to each
+/// `log σⱼ` is 1.
+pub fn gaussian_entropy<F: Real>(log_std: ArrayView1<'_, F>) -> F {
+    let c = real::<F>(0.5 * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln());
+    log_std.iter().fold(F::zero(), |s, &l| s + l + c)
+}
+
 /// A batch as a 2-D array from rows.
 pub fn batch<F: Real>(rows: &[Vec<F>]) -> Array2<F> {
     let n = rows.len();
@@ -405,6 +487,72 @@ mod tests {
         assert!(before > 1.0);
         let after = p.grad.iter().map(|g| g * g).sum::<f64>().sqrt();
         assert!((after - 1.0).abs() < 1e-12);
+    }
+
+    /// Central-difference gradient of a scalar function of a 2-D array.
+    fn numeric(x: &Array2<f64>, f: impl Fn(&Array2<f64>) -> f64) -> Array2<f64> {
+        let h = 1e-6;
+        let mut g = Array2::zeros(x.raw_dim());
+        for (idx, gi) in g.indexed_iter_mut() {
+            let mut a = x.clone();
+            a[idx] += h;
+            let up = f(&a);
+            a[idx] -= 2.0 * h;
+            *gi = (up - f(&a)) / (2.0 * h);
+        }
+        g
+    }
+
+    fn close(a: &Array2<f64>, b: &Array2<f64>) {
+        for (x, y) in a.iter().zip(b.iter()) {
+            assert!((x - y).abs() < 1e-7 + 1e-5 * y.abs(), "{a:?} vs {b:?}");
+        }
+    }
+
+    #[test]
+    fn logsumexp_and_softmax_are_stable_and_their_gradients_match_differences() {
+        let x = batch(&[
+            vec![1000.0, 1000.0],
+            vec![-3.0, 0.5],
+            vec![f64::NEG_INFINITY, 2.0],
+        ]);
+        let l = logsumexp(&x);
+        assert!((l[0] - (1000.0 + 2f64.ln())).abs() < 1e-9, "no overflow");
+        assert!((l[2] - 2.0).abs() < 1e-12);
+        let s = softmax(&x);
+        assert!(s.rows().into_iter().all(|r| (r.sum() - 1.0).abs() < 1e-12));
+        let x = batch(&[vec![0.3, -1.2, 2.0, 0.1], vec![1.5, 1.4, -0.7, 0.0]]);
+        let w = vector(&[0.7, -1.3]);
+        let g = logsumexp_backward(&x, w.view());
+        close(&g, &numeric(&x, |a| logsumexp(a).dot(&w)));
+        let dy = batch(&[vec![0.2, -0.5, 1.0, 0.3], vec![-1.0, 0.4, 0.0, 2.0]]);
+        let g = softmax_backward(&softmax(&x), dy.view());
+        close(&g, &numeric(&x, |a| (softmax(a) * &dy).sum()));
+    }
+
+    #[test]
+    fn gaussian_log_prob_and_its_gradients_match_differences() {
+        let act = batch(&[vec![0.5, -1.0], vec![2.0, 0.3], vec![-0.2, 0.0]]);
+        let mean = batch(&[vec![0.1, -0.7], vec![1.0, 0.5], vec![0.0, -0.4]]);
+        let ls = vector(&[-0.3, 0.4]);
+        let (lp, dm, dls) = gaussian_log_prob(act.view(), mean.view(), ls.view());
+        // Against the textbook density.
+        let s0 = (-0.3f64).exp();
+        let s1 = 0.4f64.exp();
+        let pdf = |x: f64, m: f64, s: f64| {
+            (-(x - m) * (x - m) / (2.0 * s * s)).exp() / (s * (2.0 * std::f64::consts::PI).sqrt())
+        };
+        assert!((lp[0] - (pdf(0.5, 0.1, s0) * pdf(-1.0, -0.7, s1)).ln()).abs() < 1e-12);
+        let total = |m: &Array2<f64>, l: &Array1<f64>| {
+            gaussian_log_prob(act.view(), m.view(), l.view()).0.sum()
+        };
+        close(&dm, &numeric(&mean, |m| total(m, &ls)));
+        let l2 = ls.clone().insert_axis(Axis(0));
+        let num = numeric(&l2, |l| total(&mean, &l.row(0).to_owned()));
+        close(&dls.insert_axis(Axis(0)), &num);
+        let h = gaussian_entropy(ls.view());
+        let want = -0.3 + 0.4 + (2.0 * std::f64::consts::PI * std::f64::consts::E).ln();
+        assert!((h - want).abs() < 1e-12);
     }
 
     #[test]
