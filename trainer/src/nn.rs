@@ -7,9 +7,9 @@
 //! network ([`Params`]); a layer holds offsets into it, so exporting to a weight file is a copy
 //! and the optimiser ([`Adam`]) steps over one slice.
 //!
-//! So far: [`Linear`], ReLU, tanh, MSE and Huber losses, [`logsumexp`] and [`softmax`],
-//! the diagonal Gaussian's log-probability and entropy, Adam. Still to come (issue 5): LayerNorm
-//! and masked multi-head self-attention.
+//! So far: [`Linear`], [`LayerNorm`], ReLU, tanh, MSE and Huber losses, [`logsumexp`] and
+//! [`softmax`], the diagonal Gaussian's log-probability and entropy, Adam. Still to come
+//! (issue 5): masked multi-head self-attention.
 
 use ndarray::{Array1, Array2, ArrayView1, ArrayView2, Axis};
 use num_traits::Float;
@@ -269,6 +269,104 @@ impl<F: Real> Adam<F> {
             let vh = self.v[i] / c2;
             params.data[i] -= self.lr * mh / (vh.sqrt() + self.eps);
         }
+    }
+}
+
+/// Layer normalisation over each row's features, with a learned gain and bias
+/// (`y = γ ⊙ (x − μ) / √(σ² + ε) + β`), `γ` then `β` in the parameter buffer.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LayerNorm {
+    /// Features per row.
+    pub features: usize,
+    /// Offset of `γ` (`β` follows).
+    pub offset: usize,
+    /// The variance floor ε.
+    pub eps: f64,
+}
+
+/// What [`LayerNorm::forward`] keeps for the backward pass.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LayerNormCache<F> {
+    /// The normalised input `x̂`.
+    pub normed: Array2<F>,
+    /// `1 / √(σ² + ε)` per row.
+    pub inv_std: Array1<F>,
+}
+
+impl LayerNorm {
+    /// A layer with `γ = 1`, `β = 0`, ε = 1e-5.
+    pub fn new<F: Real>(params: &mut Params<F>, features: usize) -> LayerNorm {
+        let offset = params.alloc(2 * features, |i| {
+            if i < features {
+                F::one()
+            } else {
+                F::zero()
+            }
+        });
+        LayerNorm {
+            features,
+            offset,
+            eps: 1e-5,
+        }
+    }
+
+    /// The normalised batch and what the backward pass needs.
+    pub fn forward<F: Real>(
+        &self,
+        params: &Params<F>,
+        x: ArrayView2<'_, F>,
+    ) -> (Array2<F>, LayerNormCache<F>) {
+        let d = self.features;
+        let n = real::<F>(d as f64);
+        let eps = real::<F>(self.eps);
+        let gamma = &params.data[self.offset..self.offset + d];
+        let beta = &params.data[self.offset + d..self.offset + 2 * d];
+        let mut normed = x.to_owned();
+        let mut inv_std = Array1::zeros(x.nrows());
+        let mut y = Array2::zeros(x.raw_dim());
+        for (i, mut row) in normed.rows_mut().into_iter().enumerate() {
+            let mean = row.fold(F::zero(), |s, &v| s + v) / n;
+            let var = row.fold(F::zero(), |s, &v| s + (v - mean) * (v - mean)) / n;
+            let k = F::one() / (var + eps).sqrt();
+            inv_std[i] = k;
+            row.mapv_inplace(|v| (v - mean) * k);
+            for j in 0..d {
+                y[[i, j]] = gamma[j] * row[j] + beta[j];
+            }
+        }
+        (y, LayerNormCache { normed, inv_std })
+    }
+
+    /// Adds `dL/dγ`, `dL/dβ` to the gradients and returns `dL/dx`.
+    pub fn backward<F: Real>(
+        &self,
+        params: &mut Params<F>,
+        cache: &LayerNormCache<F>,
+        dy: ArrayView2<'_, F>,
+    ) -> Array2<F> {
+        let d = self.features;
+        let n = real::<F>(d as f64);
+        let mut dx = Array2::zeros(dy.raw_dim());
+        for i in 0..dy.nrows() {
+            let xh = cache.normed.row(i);
+            let mut dxh = vec![F::zero(); d];
+            for j in 0..d {
+                let g = dy[[i, j]];
+                params.grad[self.offset + j] += g * xh[j];
+                params.grad[self.offset + d + j] += g;
+                dxh[j] = g * params.data[self.offset + j];
+            }
+            let sum = dxh.iter().fold(F::zero(), |s, &v| s + v);
+            let dot = dxh
+                .iter()
+                .zip(xh.iter())
+                .fold(F::zero(), |s, (&a, &b)| s + a * b);
+            let k = cache.inv_std[i];
+            for j in 0..d {
+                dx[[i, j]] = k / n * (n * dxh[j] - sum - xh[j] * dot);
+            }
+        }
+        dx
     }
 }
 
@@ -553,6 +651,36 @@ mod tests {
         let h = gaussian_entropy(ls.view());
         let want = -0.3 + 0.4 + (2.0 * std::f64::consts::PI * std::f64::consts::E).ln();
         assert!((h - want).abs() < 1e-12);
+    }
+
+    #[test]
+    fn layer_norm_normalises_and_its_gradients_match_differences() {
+        let mut rng = Rng::new(11);
+        let mut p: Params<f64> = Params::new();
+        let ln = LayerNorm::new(&mut p, 5);
+        // Non-trivial gain and bias, so their gradients are tested too.
+        for v in p.data.iter_mut() {
+            *v += rng.range(-0.5, 0.5);
+        }
+        let x = Array2::from_shape_fn((3, 5), |_| rng.range(-3.0, 3.0));
+        let w = Array2::from_shape_fn((3, 5), |_| rng.range(-1.0, 1.0));
+        let loss = |p: &Params<f64>, x: &Array2<f64>| (ln.forward(p, x.view()).0 * &w).sum();
+        let (_, cache) = ln.forward(&p, x.view());
+        for r in cache.normed.rows() {
+            assert!(r.sum().abs() < 1e-9 && ((r.mapv(|v| v * v).sum() / 5.0) - 1.0).abs() < 1e-4);
+        }
+        p.zero_grad();
+        let dx = ln.backward(&mut p, &cache, w.view());
+        close(&dx, &numeric(&x, |a| loss(&p, a)));
+        let h = 1e-6;
+        for i in 0..p.data.len() {
+            let mut q = p.clone();
+            q.data[i] += h;
+            let up = loss(&q, &x);
+            q.data[i] -= 2.0 * h;
+            let fd = (up - loss(&q, &x)) / (2.0 * h);
+            assert!((fd - p.grad[i]).abs() < 1e-7 + 1e-5 * fd.abs(), "param {i}");
+        }
     }
 
     #[test]
