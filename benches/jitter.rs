@@ -29,7 +29,7 @@ use runtime::policy::{random_weights, Architecture, Policy};
 use runtime::service::{RsuClient, RtAnswer, RtJob, RtWorker};
 use runtime::synthetic;
 use runtime::telemetry::Histogram;
-use runtime::wire::{BevFrame, CommandFrame};
+use runtime::wire::BevFrame;
 use weights::Role;
 
 struct Row {
@@ -89,11 +89,7 @@ fn paced_ticks(n: usize, period: Duration, warm: Option<Duration>) -> Histogram 
     let frames = frames();
     let mut w = worker();
     on_rt_cpu(move || {
-        let mut a = RtAnswer {
-            cmd: CommandFrame::EMPTY,
-            late: false,
-            job: 0,
-        };
+        let mut a = RtAnswer::EMPTY;
         let mut h = Histogram::EMPTY;
         let t0 = Instant::now();
         for i in 0..n {
@@ -127,11 +123,7 @@ fn ticks(n: usize) -> Histogram {
     let frames = frames();
     let mut w = worker();
     on_rt_cpu(move || {
-        let mut a = RtAnswer {
-            cmd: CommandFrame::EMPTY,
-            late: false,
-            job: 0,
-        };
+        let mut a = RtAnswer::EMPTY;
         let mut h = Histogram::EMPTY;
         for i in 0..n + 2_000 {
             let job = RtJob {

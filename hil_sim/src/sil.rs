@@ -189,11 +189,6 @@ impl SilLink {
         })
     }
 
-    /// The sequence number of the last frame sent.
-    pub fn last_seq(&self) -> u64 {
-        self.seq
-    }
-
     fn exchange(&mut self, frame: &BevFrame) -> Option<CommandFrame> {
         if self.opts.mode == Mode::Realtime {
             let now = Instant::now();
@@ -347,11 +342,6 @@ impl SpawnedRsu {
             .spawn()
             .map_err(|e| anyhow::anyhow!("cannot start {}: {e}", rsu.display()))?;
         Ok(SpawnedRsu { child })
-    }
-
-    /// The child's process id.
-    pub fn pid(&self) -> u32 {
-        self.child.id()
     }
 
     /// Whether it has exited.

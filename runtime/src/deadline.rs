@@ -205,16 +205,6 @@ impl DeadlineMonitor {
         })
     }
 
-    /// The frame period, ns.
-    pub fn period_ns(&self) -> u64 {
-        self.period_ns
-    }
-
-    /// The budget, ns.
-    pub fn budget_ns(&self) -> u64 {
-        self.budget_ns
-    }
-
     /// How long before the deadline the fallback is sent, ns.
     pub fn guard_ns(&self) -> u64 {
         self.guard_ns

@@ -173,14 +173,9 @@ pub fn install_signal_handlers() -> Result<(), String> {
     }
 }
 
-/// Whether SIGINT or SIGTERM arrived (or [`request_stop`] was called).
+/// Whether SIGINT or SIGTERM arrived.
 pub fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
-}
-
-/// Asks the service to stop, as SIGTERM would.
-pub fn request_stop() {
-    STOP.store(true, Ordering::SeqCst);
 }
 
 /// Whether SIGUSR1 arrived since the last call.

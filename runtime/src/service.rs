@@ -146,11 +146,6 @@ impl Names {
         })
     }
 
-    /// The prefix.
-    pub fn prefix(&self) -> &str {
-        &self.prefix
-    }
-
     fn name(&self, what: &str) -> Result<ServiceName, ServeError> {
         ServiceName::new(&format!("{}/{what}", self.prefix)).map_err(ipc("service name"))
     }
@@ -171,10 +166,10 @@ pub fn node() -> Result<Node<Ipc>, ServeError> {
 
 /// The five services, opened (or created) with the settings both ends share.
 pub struct Ports {
-    bev: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, BevFrame, ()>,
-    bev_wake: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
-    cmd: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, CommandFrame, ()>,
-    cmd_wake: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+    bev: PubSub<BevFrame>,
+    bev_wake: Event,
+    cmd: PubSub<CommandFrame>,
+    cmd_wake: Event,
 }
 
 impl Ports {
@@ -216,6 +211,31 @@ impl Ports {
             cmd_wake: event(names.name("cmd/wake")?, "open P/cmd/wake")?,
         })
     }
+}
+
+type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>;
+type Event = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
+
+fn publisher<T: core::fmt::Debug + ZeroCopySend>(
+    f: &PubSub<T>,
+    stage: &'static str,
+) -> Result<Publisher<Ipc, T, ()>, ServeError> {
+    f.publisher_builder().create().map_err(ipc(stage))
+}
+
+fn subscriber<T: core::fmt::Debug + ZeroCopySend>(
+    f: &PubSub<T>,
+    stage: &'static str,
+) -> Result<Subscriber<Ipc, T, ()>, ServeError> {
+    f.subscriber_builder().create().map_err(ipc(stage))
+}
+
+fn notifier(f: &Event, stage: &'static str) -> Result<Notifier<Ipc>, ServeError> {
+    f.notifier_builder().create().map_err(ipc(stage))
+}
+
+fn listener(f: &Event, stage: &'static str) -> Result<Listener<Ipc>, ServeError> {
+    f.listener_builder().create().map_err(ipc(stage))
 }
 
 fn telemetry_service(
@@ -302,6 +322,15 @@ pub struct RtAnswer {
     pub late: bool,
     /// The job this answers.
     pub job: u64,
+}
+
+impl RtAnswer {
+    /// An answer to nothing yet (a buffer to tick into).
+    pub const EMPTY: RtAnswer = RtAnswer {
+        cmd: CommandFrame::EMPTY,
+        late: false,
+        job: 0,
+    };
 }
 
 /// What one RT tick did, for telemetry.
@@ -438,11 +467,7 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
         dropped: &AtomicU64,
         warm_period: Option<Duration>,
     ) {
-        let mut answer = RtAnswer {
-            cmd: CommandFrame::EMPTY,
-            late: false,
-            job: 0,
-        };
+        let mut answer = RtAnswer::EMPTY;
         let mut scratch = answer;
         let mut last: Option<RtJob> = None;
         let mut warm_at: Option<u64> = None;
@@ -656,26 +681,10 @@ where
     let node = node()?;
     let ports = Ports::open(&node, &names)?;
     let io = Io {
-        subscriber: ports
-            .bev
-            .subscriber_builder()
-            .create()
-            .map_err(ipc("BEV subscriber"))?,
-        listener: ports
-            .bev_wake
-            .listener_builder()
-            .create()
-            .map_err(ipc("BEV listener"))?,
-        publisher: ports
-            .cmd
-            .publisher_builder()
-            .create()
-            .map_err(ipc("command publisher"))?,
-        notifier: ports
-            .cmd_wake
-            .notifier_builder()
-            .create()
-            .map_err(ipc("command notifier"))?,
+        subscriber: subscriber(&ports.bev, "BEV subscriber")?,
+        listener: listener(&ports.bev_wake, "BEV listener")?,
+        publisher: publisher(&ports.cmd, "command publisher")?,
+        notifier: notifier(&ports.cmd_wake, "command notifier")?,
     };
     let (mut jobs_tx, jobs_rx) = rtrb::RingBuffer::<RtJob>::new(RING);
     let (answers_tx, mut answers_rx) = rtrb::RingBuffer::<RtAnswer>::new(RING);
@@ -916,10 +925,7 @@ fn telemetry_loop(
 ) -> Telemetry {
     let publisher = node()
         .and_then(|n| {
-            let p = telemetry_service(&n, names)?
-                .publisher_builder()
-                .create()
-                .map_err(ipc("telemetry publisher"))?;
+            let p = publisher(&telemetry_service(&n, names)?, "telemetry publisher")?;
             Ok((n, p))
         })
         .map_err(|e| eprintln!("rsu: warning: telemetry is not published ({e})"))
@@ -1011,31 +1017,12 @@ impl RsuClient {
         let names = Names::new(prefix)?;
         let node = node()?;
         let ports = Ports::open(&node, &names)?;
-        let telemetry = telemetry_service(&node, &names)?
-            .subscriber_builder()
-            .create()
-            .map_err(ipc("telemetry subscriber"))?;
+        let telemetry = subscriber(&telemetry_service(&node, &names)?, "telemetry subscriber")?;
         Ok(RsuClient {
-            publisher: ports
-                .bev
-                .publisher_builder()
-                .create()
-                .map_err(ipc("BEV publisher"))?,
-            notifier: ports
-                .bev_wake
-                .notifier_builder()
-                .create()
-                .map_err(ipc("BEV notifier"))?,
-            subscriber: ports
-                .cmd
-                .subscriber_builder()
-                .create()
-                .map_err(ipc("command subscriber"))?,
-            listener: ports
-                .cmd_wake
-                .listener_builder()
-                .create()
-                .map_err(ipc("command listener"))?,
+            publisher: publisher(&ports.bev, "BEV publisher")?,
+            notifier: notifier(&ports.bev_wake, "BEV notifier")?,
+            subscriber: subscriber(&ports.cmd, "command subscriber")?,
+            listener: listener(&ports.cmd_wake, "command listener")?,
             telemetry,
             _node: node,
             latest: None,
@@ -1150,11 +1137,7 @@ mod tests {
         let clock = FakeClock::at(1_000);
         let mut w = worker(&clock, 0);
         let frame = synthetic::busy_frame(3, 3, 30, w.controller.map());
-        let mut a = RtAnswer {
-            cmd: CommandFrame::EMPTY,
-            late: false,
-            job: 0,
-        };
+        let mut a = RtAnswer::EMPTY;
         let r = w.tick(
             &RtJob {
                 frame,
@@ -1190,11 +1173,7 @@ mod tests {
         let mut w = worker(&clock, 0);
         let mut frame = synthetic::busy_frame(3, 2, 30, w.controller.map());
         frame.map_id = 999;
-        let mut a = RtAnswer {
-            cmd: CommandFrame::EMPTY,
-            late: false,
-            job: 0,
-        };
+        let mut a = RtAnswer::EMPTY;
         let r = w.tick(
             &RtJob {
                 frame,
