@@ -7,11 +7,11 @@
 //! network ([`Params`]); a layer holds offsets into it, so exporting to a weight file is a copy
 //! and the optimiser ([`Adam`]) steps over one slice.
 //!
-//! So far: [`Linear`], [`LayerNorm`], ReLU, tanh, MSE and Huber losses, [`logsumexp`] and
-//! [`softmax`], the diagonal Gaussian's log-probability and entropy, Adam. Still to come
-//! (issue 5): masked multi-head self-attention.
+//! The layers: [`Linear`], [`LayerNorm`], masked multi-head [`Attention`], ReLU, tanh; the
+//! losses MSE and Huber; [`logsumexp`] and [`softmax`]; the diagonal Gaussian's log-probability
+//! and entropy; the optimiser Adam with global gradient-norm clipping.
 
-use ndarray::{Array1, Array2, ArrayView1, ArrayView2, Axis};
+use ndarray::{Array1, Array2, Array3, ArrayView1, ArrayView2, ArrayView3, Axis};
 use num_traits::Float;
 
 /// A float the layers run in (`f32` for training, `f64` for gradient checks).
@@ -452,6 +452,209 @@ pub fn gaussian_entropy<F: Real>(log_std: ArrayView1<'_, F>) -> F {
     log_std.iter().fold(F::zero(), |s, &l| s + l + c)
 }
 
+/// Multi-head scaled dot-product attention with a key-padding mask (Vaswani et al. 2017), over
+/// a batch of token sequences already embedded to `d_model`: per head `h`,
+/// `softmax(q_h k_hᵀ / √d_h) v_h` with `q = x Wqᵀ + bq`, `k = x Wkᵀ + bk`, `v = x Wvᵀ + bv` and
+/// padded tokens left out of every softmax. The heads' outputs are concatenated; the output
+/// projection is a separate [`Linear`] (the weight file's `attn.out`).
+///
+/// Only the first `queries` tokens ask (1 for the deployed policy, where the ego token attends
+/// to every road user; the token count for full self-attention); every present token answers. A
+/// row whose tokens are all padding gives zeros.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Attention {
+    /// Width of a token.
+    pub d_model: usize,
+    /// Heads (`d_model` is a multiple of it).
+    pub heads: usize,
+    /// Query projection.
+    pub q: Linear,
+    /// Key projection.
+    pub k: Linear,
+    /// Value projection.
+    pub v: Linear,
+}
+
+/// What [`Attention::forward`] keeps for the backward pass.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AttentionCache<F> {
+    n: usize,
+    tokens: usize,
+    queries: usize,
+    x: Array2<F>,
+    xq: Array2<F>,
+    q: Array2<F>,
+    k: Array2<F>,
+    v: Array2<F>,
+    mask: Vec<bool>,
+    /// Attention weights `[row][head][query][token]`, flat.
+    weights: Vec<F>,
+}
+
+impl Attention {
+    /// Three `d_model × d_model` projections in `params` (PyTorch's default initialisation).
+    pub fn new<F: Real>(
+        params: &mut Params<F>,
+        d_model: usize,
+        heads: usize,
+        mut uniform: impl FnMut() -> f64,
+    ) -> Attention {
+        assert!(
+            heads > 0 && d_model % heads == 0,
+            "d_model {d_model} is not a multiple of {heads} heads"
+        );
+        let q = Linear::new(params, d_model, d_model, &mut uniform);
+        let k = Linear::new(params, d_model, d_model, &mut uniform);
+        let v = Linear::new(params, d_model, d_model, &mut uniform);
+        Attention {
+            d_model,
+            heads,
+            q,
+            k,
+            v,
+        }
+    }
+
+    /// The attended values `[n, queries, d_model]` for tokens `x` of shape
+    /// `[n, tokens, d_model]` with `mask[i, j]` true where token `j` of row `i` is present.
+    pub fn forward<F: Real>(
+        &self,
+        params: &Params<F>,
+        x: ArrayView3<'_, F>,
+        mask: ArrayView2<'_, bool>,
+        queries: usize,
+    ) -> (Array3<F>, AttentionCache<F>) {
+        let (n, t, d) = x.dim();
+        assert_eq!(d, self.d_model, "token width");
+        assert_eq!(mask.dim(), (n, t), "mask shape");
+        let nq = queries.min(t);
+        let flat = |rows: usize, take: usize| {
+            Array2::from_shape_fn((rows * take, d), |(r, c)| x[[r / take, r % take, c]])
+        };
+        let xf = flat(n, t);
+        let xq = flat(n, nq);
+        let q = self.q.forward(params, xq.view());
+        let k = self.k.forward(params, xf.view());
+        let v = self.v.forward(params, xf.view());
+        let (heads, dh) = (self.heads, d / self.heads);
+        let scale = F::one() / real::<F>(dh as f64).sqrt();
+        let mut weights = vec![F::zero(); n * heads * nq * t];
+        let mut out = Array3::zeros((n, nq, d));
+        let mut scores = vec![F::zero(); t];
+        for i in 0..n {
+            for h in 0..heads {
+                let cols = h * dh..(h + 1) * dh;
+                for a in 0..nq {
+                    let mut max = F::neg_infinity();
+                    for j in 0..t {
+                        if mask[[i, j]] {
+                            let s = cols
+                                .clone()
+                                .fold(F::zero(), |s, c| s + q[[i * nq + a, c]] * k[[i * t + j, c]])
+                                * scale;
+                            scores[j] = s;
+                            max = max.max(s);
+                        }
+                    }
+                    if max == F::neg_infinity() {
+                        continue; // every token is padding: zeros
+                    }
+                    let w = &mut weights[((i * heads + h) * nq + a) * t..][..t];
+                    let mut total = F::zero();
+                    for j in 0..t {
+                        if mask[[i, j]] {
+                            w[j] = (scores[j] - max).exp();
+                            total += w[j];
+                        }
+                    }
+                    for j in 0..t {
+                        w[j] = w[j] / total;
+                        if w[j] != F::zero() {
+                            for c in cols.clone() {
+                                out[[i, a, c]] += w[j] * v[[i * t + j, c]];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let cache = AttentionCache {
+            n,
+            tokens: t,
+            queries: nq,
+            x: xf,
+            xq,
+            q,
+            k,
+            v,
+            mask: mask.iter().copied().collect(),
+            weights,
+        };
+        (out, cache)
+    }
+
+    /// Adds the projections' gradients to the buffer and returns `dL/dx`, `[n, tokens,
+    /// d_model]`, from the output's gradient `dy`, `[n, queries, d_model]`.
+    pub fn backward<F: Real>(
+        &self,
+        params: &mut Params<F>,
+        cache: &AttentionCache<F>,
+        dy: ArrayView3<'_, F>,
+    ) -> Array3<F> {
+        let (n, t, nq, d) = (cache.n, cache.tokens, cache.queries, self.d_model);
+        assert_eq!(dy.dim(), (n, nq, d), "gradient shape");
+        let (heads, dh) = (self.heads, d / self.heads);
+        let scale = F::one() / real::<F>(dh as f64).sqrt();
+        let (q, k, v) = (&cache.q, &cache.k, &cache.v);
+        let mut dq = Array2::zeros(q.raw_dim());
+        let mut dk = Array2::zeros(k.raw_dim());
+        let mut dv = Array2::zeros(v.raw_dim());
+        let mut dw = vec![F::zero(); t];
+        for i in 0..n {
+            for h in 0..heads {
+                let cols = h * dh..(h + 1) * dh;
+                for a in 0..nq {
+                    let w = &cache.weights[((i * heads + h) * nq + a) * t..][..t];
+                    let mut dot = F::zero();
+                    for j in 0..t {
+                        dw[j] = F::zero();
+                        if cache.mask[i * t + j] {
+                            for c in cols.clone() {
+                                let g = dy[[i, a, c]];
+                                dw[j] += g * v[[i * t + j, c]];
+                                dv[[i * t + j, c]] += w[j] * g;
+                            }
+                            dot += w[j] * dw[j];
+                        }
+                    }
+                    for j in 0..t {
+                        if !cache.mask[i * t + j] {
+                            continue;
+                        }
+                        let ds = w[j] * (dw[j] - dot) * scale;
+                        for c in cols.clone() {
+                            dq[[i * nq + a, c]] += ds * k[[i * t + j, c]];
+                            dk[[i * t + j, c]] += ds * q[[i * nq + a, c]];
+                        }
+                    }
+                }
+            }
+        }
+        let dxq = self.q.backward(params, cache.xq.view(), dq.view());
+        let dxk = self.k.backward(params, cache.x.view(), dk.view());
+        let dxv = self.v.backward(params, cache.x.view(), dv.view());
+        Array3::from_shape_fn((n, t, d), |(i, j, c)| {
+            let r = i * t + j;
+            let from_q = if j < nq {
+                dxq[[i * nq + j, c]]
+            } else {
+                F::zero()
+            };
+            dxk[[r, c]] + dxv[[r, c]] + from_q
+        })
+    }
+}
+
 /// A batch as a 2-D array from rows.
 pub fn batch<F: Real>(rows: &[Vec<F>]) -> Array2<F> {
     let n = rows.len();
@@ -680,6 +883,62 @@ mod tests {
             q.data[i] -= 2.0 * h;
             let fd = (up - loss(&q, &x)) / (2.0 * h);
             assert!((fd - p.grad[i]).abs() < 1e-7 + 1e-5 * fd.abs(), "param {i}");
+        }
+    }
+
+    #[test]
+    fn attention_masks_padding_and_its_gradients_match_differences() {
+        let mut rng = Rng::new(21);
+        let mut p: Params<f64> = Params::new();
+        let att = Attention::new(&mut p, 8, 2, || rng.uniform());
+        let (n, t) = (3, 5);
+        let x = Array3::from_shape_fn((n, t, 8), |_| rng.range(-1.5, 1.5));
+        // Row 0 full, row 1 with padding in the middle, row 2 all padding.
+        let mask = Array2::from_shape_fn((n, t), |(i, j)| match i {
+            0 => true,
+            1 => j != 1 && j != 3,
+            _ => false,
+        });
+        for queries in [1, t] {
+            let w = Array3::from_shape_fn((n, queries, 8), |_| rng.range(-1.0, 1.0));
+            let loss = |p: &Params<f64>, x: &Array3<f64>| {
+                (att.forward(p, x.view(), mask.view(), queries).0 * &w).sum()
+            };
+            let (y, cache) = att.forward(&p, x.view(), mask.view(), queries);
+            assert!(y.index_axis(Axis(0), 2).iter().all(|&v| v == 0.0));
+            // A padded token's content changes nothing.
+            let mut x2 = x.clone();
+            x2[[1, 3, 0]] += 10.0;
+            let y2 = att.forward(&p, x2.view(), mask.view(), queries).0;
+            let (a, b) = (y.index_axis(Axis(0), 1), y2.index_axis(Axis(0), 1));
+            let rows = if queries == 1 { 1 } else { 3 }; // query 3 itself is moved
+            for r in 0..rows {
+                for c in 0..8 {
+                    assert!((a[[r, c]] - b[[r, c]]).abs() < 1e-12);
+                }
+            }
+            p.zero_grad();
+            let dx = att.backward(&mut p, &cache, w.view());
+            let h = 1e-6;
+            for ((i, j, c), &g) in dx.indexed_iter() {
+                let mut xp = x.clone();
+                xp[[i, j, c]] += h;
+                let up = loss(&p, &xp);
+                xp[[i, j, c]] -= 2.0 * h;
+                let fd = (up - loss(&p, &xp)) / (2.0 * h);
+                assert!(
+                    (fd - g).abs() < 1e-7 + 1e-5 * fd.abs(),
+                    "x[{i},{j},{c}]: {fd} vs {g}"
+                );
+            }
+            for i in 0..p.data.len() {
+                let mut q = p.clone();
+                q.data[i] += h;
+                let up = loss(&q, &x);
+                q.data[i] -= 2.0 * h;
+                let fd = (up - loss(&q, &x)) / (2.0 * h);
+                assert!((fd - p.grad[i]).abs() < 1e-7 + 1e-5 * fd.abs(), "param {i}");
+            }
         }
     }
 
