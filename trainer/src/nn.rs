@@ -500,7 +500,7 @@ impl Attention {
         mut uniform: impl FnMut() -> f64,
     ) -> Attention {
         assert!(
-            heads > 0 && d_model % heads == 0,
+            heads > 0 && d_model.is_multiple_of(heads),
             "d_model {d_model} is not a multiple of {heads} heads"
         );
         let q = Linear::new(params, d_model, d_model, &mut uniform);
