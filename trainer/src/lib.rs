@@ -15,4 +15,5 @@
 pub mod frames;
 pub mod ind;
 pub mod nn;
+pub mod scenes;
 pub mod transitions;

@@ -128,6 +128,34 @@ pub fn match_route(map: &RouteMap, states: &[TrackState]) -> Option<(u8, u8, f64
     }
 }
 
+/// The observation of object `ego_id` in `frame` as the RSU builds it with that object as a CAV
+/// on `route` with `role` and steering angle `steer`; `None` if the builder refuses.
+pub fn observe(
+    frame: &BevFrame,
+    ego_id: u32,
+    route: (u8, u8),
+    role: Role,
+    steer: f64,
+    map: &impl JunctionGeometry,
+) -> Option<Observation> {
+    let mut f = *frame;
+    f.cav_count = 0;
+    f.push_cav(CavReport {
+        cav_id: 0,
+        object_id: ego_id,
+        route_entry: route.0,
+        route_exit: route.1,
+        role: role as u8,
+        reserved: 0,
+        steering: steer as f32,
+    })
+    .ok()?;
+    let valid = obs::validate_frame(&f).ok()?;
+    let mut o = Observation::ZERO;
+    obs::build(&valid, 0, map, &mut o).ok()?;
+    Some(o)
+}
+
 /// The observation of vehicle `object_id` at each of `frames` (indices `first ..`), as the RSU
 /// would build it with that vehicle as a CAV on route `(entry, exit)` with `role`, its steering
 /// angle from `steer`. A step whose frame lacks the vehicle or is refused by the builder gives
@@ -145,24 +173,7 @@ pub fn observations(
     steer
         .iter()
         .enumerate()
-        .map(|(k, &delta)| {
-            let mut f = *frames.get(first + k)?;
-            f.cav_count = 0;
-            f.push_cav(CavReport {
-                cav_id: 0,
-                object_id,
-                route_entry: route.0,
-                route_exit: route.1,
-                role: role as u8,
-                reserved: 0,
-                steering: delta as f32,
-            })
-            .ok()?;
-            let valid = obs::validate_frame(&f).ok()?;
-            let mut o = Observation::ZERO;
-            obs::build(&valid, 0, map, &mut o).ok()?;
-            Some(o)
-        })
+        .map(|(k, &delta)| observe(frames.get(first + k)?, object_id, route, role, delta, map))
         .collect()
 }
 

@@ -1,0 +1,571 @@
+//! Scenes: one recorded vehicle's pass through the junction, as the ego, with everything the
+//! offline stage needs from it — its states at 10 Hz, its estimated actions, its observations
+//! (the runtime's builder), and the reward of every step (hil_sim's reward function) — and a
+//! log-replay in which a policy drives that vehicle instead (the "policy reward vs dataset
+//! behaviour" measurement, issue 5).
+//!
+//! # A scene
+//!
+//! A vehicle track is a scene when its role follows from its path ([`crate::frames::role_of`]),
+//! it matches one route of the junction ([`crate::transitions::match_route`]) and it gets
+//! through: its rear passes the route's junction exit (`s − length/2 ≥ s_exit`, the plant's
+//! rule for a CAV being through) before the recording ends. Step 0 is the first 10 Hz step at
+//! which the runtime's builder accepts its observation; the last step is the first one past the
+//! exit. Tracks cut off by the recording's end are not scenes (no honest end to their return).
+//!
+//! # The reward of a step
+//!
+//! [`step_info`] fills hil_sim's [`CavStepInfo`] from two consecutive frames and the ego's new
+//! state, and [`hil_sim::reward::reward`] turns it into the reward, exactly as the plant's RL
+//! interface does, term by term:
+//!
+//! - speed and jerk from the ego's state (jerk from consecutive accelerations);
+//! - TTC to every other road user in the frame (discs of half-width + 0.2 m, vehicles within
+//!   60 m, pedestrians and cyclists within 40 m, constant velocity — hil_sim's rule);
+//! - hard brakes caused: other vehicles within 20 m whose speed fell by more than 3 m/s² × dt
+//!   since the previous frame;
+//! - collision: the ego's box overlaps another road user's (oriented boxes);
+//! - off the road: more than `off_road_m` (3 m, hil_sim's default) from the route's centre line;
+//! - finished: the step the ego gets through;
+//! - **failed to yield is always false**: a recording carries no right-of-way, so this term is
+//!   zero for the recorded driver and for the policy alike.
+//!
+//! # Log-replay ([`replay`])
+//!
+//! The policy drives the ego from its recorded initial state (position, heading, speed,
+//! steering) on hil_sim's kinematic bicycle ([`hil_sim::vehicle::Kinematics::step`], a car's
+//! limits); every other road user moves as recorded and does not react (the non-reactive
+//! closed-loop replay of nuPlan and similar benchmarks). Each step the recorded frame gets the
+//! ego's simulated box in place of its recorded one, the observation is built by the runtime's
+//! builder, and the step's reward by [`step_info`]. It ends when the ego is through, collides,
+//! leaves the road, or times out: [`REPLAY_EXTRA_S`] after the recorded driver got through, or
+//! when the recording runs out of frames. Because replayed drivers cannot react, a collision in
+//! which a replayed vehicle runs into the ego from behind is not the ego's doing: it is counted
+//! ([`ReplayResult::rear_ended`]), that road user is ignored from then on, and the episode goes
+//! on — nuPlan's "at-fault" rule. Every other collision ends the episode with the penalty.
+//!
+//! The recorded driver's return is the same loop with the ego's recorded states in place of the
+//! simulated ones ([`human_drive`]), so both returns come from one piece of code.
+
+use runtime::geometry::{JunctionGeometry, RouteMap, RoutePath};
+use runtime::obs::Observation;
+use runtime::wire::{BevFrame, BevObject, ObjectClass};
+use weights::Role;
+
+use hil_sim::geom::Obb;
+use hil_sim::reward::{self, CavStepInfo, RewardWeights};
+use hil_sim::vehicle::{Kinematics, VehicleParams};
+
+use crate::frames;
+use crate::ind::IndRecording;
+use crate::transitions::{self, observe, ActionLimits};
+
+/// Time a replayed policy may take beyond the recorded driver's, s.
+pub const REPLAY_EXTRA_S: f64 = 20.0;
+/// Distance from the route's centre line that counts as off the road, m (hil_sim's default).
+pub const OFF_ROAD_M: f64 = 3.0;
+/// Wheelbase used to estimate steering angles and to drive a replayed ego, m.
+pub const WHEELBASE_M: f64 = 2.8;
+
+/// The ego's state at one step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EgoState {
+    /// Centre of the box, m.
+    pub pos: [f64; 2],
+    /// Heading, rad.
+    pub heading: f64,
+    /// Speed, m/s.
+    pub speed: f64,
+    /// Acceleration in the step that led here, m/s².
+    pub accel: f64,
+    /// Front-wheel steering angle, rad.
+    pub steer: f64,
+}
+
+/// One recorded vehicle's pass through the junction (module docs).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scene {
+    /// The recording it comes from.
+    pub recording: u32,
+    /// Its track id (its object id in the frames).
+    pub track_id: u32,
+    /// Its role.
+    pub role: Role,
+    /// Its route `(entry, exit)`.
+    pub route: (u8, u8),
+    /// Index of step 0 in the recording's frames.
+    pub first: usize,
+    /// Its states, step 0 to the step it got through.
+    pub states: Vec<EgoState>,
+    /// Its estimated actions `[m/s², rad/s]`, one per step but the last.
+    pub actions: Vec<[f64; 2]>,
+    /// Box length, m.
+    pub length: f64,
+    /// Box width, m.
+    pub width: f64,
+}
+
+impl Scene {
+    /// Number of steps (transitions).
+    pub fn steps(&self) -> usize {
+        self.actions.len()
+    }
+}
+
+/// Why vehicle tracks of a recording did not become scenes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct Skipped {
+    /// No role from the path (short, or neither straight nor a clear turn).
+    pub no_role: usize,
+    /// No single route fits.
+    pub no_route: usize,
+    /// Not through the junction before the recording ends.
+    pub not_through: usize,
+    /// No step whose observation the builder accepts.
+    pub no_observation: usize,
+}
+
+impl Skipped {
+    /// Adds another count.
+    pub fn add(&mut self, o: &Skipped) {
+        self.no_role += o.no_role;
+        self.no_route += o.no_route;
+        self.not_through += o.not_through;
+        self.no_observation += o.no_observation;
+    }
+}
+
+fn route_path(map: &RouteMap, route: (u8, u8)) -> Option<&RoutePath> {
+    map.route(route.0, route.1)
+}
+
+fn through(path: &RoutePath, pos: [f64; 2], length: f64) -> bool {
+    let p = path.project([pos[0] as f32, pos[1] as f32]);
+    f64::from(p.s) - length / 2.0 >= f64::from(path.s_exit())
+}
+
+/// The scenes of one recording whose frames (from [`frames::bev_frames`] at `dt`) are
+/// `frames`, on the junction `map`.
+pub fn scenes_of(
+    rec: &IndRecording,
+    frames: &[BevFrame],
+    map: &RouteMap,
+    dt: f64,
+) -> (Vec<Scene>, Skipped) {
+    let mut out = Vec::new();
+    let mut skipped = Skipped::default();
+    let Some(k0) = frames
+        .first()
+        .map(|f| (f.stamp_ns as f64 / (dt * 1e9)).round() as u64)
+    else {
+        return (out, skipped);
+    };
+    let limits = ActionLimits::default();
+    for track in rec.tracks.iter().filter(|t| t.meta.class.is_vehicle()) {
+        let Some(role) = frames::role_of(track) else {
+            skipped.no_role += 1;
+            continue;
+        };
+        let series = frames::resample(track, rec.meta.frame_rate, dt);
+        let states: Vec<_> = series.iter().map(|p| p.1).collect();
+        let Some((entry, exit, _)) = transitions::match_route(map, &states) else {
+            skipped.no_route += 1;
+            continue;
+        };
+        let route = (entry, exit);
+        let Some(path) = route_path(map, route) else {
+            skipped.no_route += 1;
+            continue;
+        };
+        let (length, width) = (track.meta.length.max(1.0), track.meta.width.max(0.5));
+        let Some(end) = states
+            .iter()
+            .position(|s| through(path, [s.x, s.y], length))
+        else {
+            skipped.not_through += 1;
+            continue;
+        };
+        let (steer, actions) = transitions::estimate_actions(&states, dt, WHEELBASE_M, &limits);
+        let frame_of = |i: usize| (series[i].0 - k0) as usize;
+        let ego: Vec<EgoState> = (0..=end)
+            .map(|i| {
+                let s = &states[i];
+                EgoState {
+                    pos: [s.x, s.y],
+                    heading: s.heading,
+                    speed: s.vx.hypot(s.vy),
+                    accel: if i > 0 { actions[i - 1][0] } else { 0.0 },
+                    steer: steer[i],
+                }
+            })
+            .collect();
+        // Step 0: the first whose observation builds.
+        let start = (0..end).find(|&i| {
+            frames.get(frame_of(i)).is_some_and(|f| {
+                observe(f, track.meta.track_id, route, role, steer[i], map).is_some()
+            })
+        });
+        let Some(start) = start else {
+            skipped.no_observation += 1;
+            continue;
+        };
+        out.push(Scene {
+            recording: rec.meta.recording_id,
+            track_id: track.meta.track_id,
+            role,
+            route,
+            first: frame_of(start),
+            states: ego[start..].to_vec(),
+            actions: actions[start..end].to_vec(),
+            length,
+            width,
+        });
+    }
+    (out, skipped)
+}
+
+/// `frame` with object `ego_id` replaced by a box at `ego` (or added, if the frame lacks it),
+/// leaving out the objects in `ignore`.
+pub fn with_ego(
+    frame: &BevFrame,
+    ego_id: u32,
+    ego: &EgoState,
+    size: (f64, f64),
+    ignore: &[u32],
+) -> BevFrame {
+    let mut f = *frame;
+    f.object_count = 0;
+    let me = BevObject {
+        id: ego_id,
+        class: ObjectClass::Car as u8,
+        x: ego.pos[0] as f32,
+        y: ego.pos[1] as f32,
+        heading: ego.heading as f32,
+        vx: (ego.speed * ego.heading.cos()) as f32,
+        vy: (ego.speed * ego.heading.sin()) as f32,
+        length: size.0 as f32,
+        width: size.1 as f32,
+        pos_std: 0.0,
+        quality: 1.0,
+        ..BevObject::EMPTY
+    };
+    let _ = f.push_object(me);
+    for o in frame.objects() {
+        if o.id != ego_id && !ignore.contains(&o.id) {
+            let _ = f.push_object(*o);
+        }
+    }
+    f
+}
+
+fn is_vru(o: &BevObject) -> bool {
+    matches!(
+        o.class(),
+        Some(ObjectClass::Pedestrian) | Some(ObjectClass::Bicycle)
+    )
+}
+
+fn obb(o: &BevObject) -> Obb {
+    Obb {
+        c: [f64::from(o.x), f64::from(o.y)],
+        heading: f64::from(o.heading),
+        hl: f64::from(o.length) / 2.0,
+        hw: f64::from(o.width) / 2.0,
+    }
+}
+
+/// What a collision with a replayed road user was.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Contact {
+    /// None.
+    None,
+    /// A replayed vehicle ran into the ego from behind (not the ego's doing; module docs).
+    RearEnded(u32),
+    /// Any other contact.
+    Collision(u32),
+}
+
+/// The step information of the ego at `ego` (size `length × width`) in `frame`, the step after
+/// `prev` (module docs: how each term is measured), and the contact, if any. `finished` and
+/// `timed_out` are the caller's to set.
+#[allow(clippy::too_many_arguments)]
+pub fn step_info(
+    prev: &BevFrame,
+    frame: &BevFrame,
+    ego_id: u32,
+    ego: &EgoState,
+    prev_accel: f64,
+    size: (f64, f64),
+    path: &RoutePath,
+    speed_limit: f64,
+    dt: f64,
+    ignore: &[u32],
+) -> (CavStepInfo, Contact) {
+    let (length, width) = size;
+    let pa = ego.pos;
+    let va = [ego.speed * ego.heading.cos(), ego.speed * ego.heading.sin()];
+    let me = Obb {
+        c: pa,
+        heading: ego.heading,
+        hl: length / 2.0,
+        hw: width / 2.0,
+    };
+    let ra = width / 2.0 + 0.2;
+    let mut ttc = f64::INFINITY;
+    let mut hard = 0;
+    let mut contact = Contact::None;
+    for o in frame.objects() {
+        if o.id == ego_id || ignore.contains(&o.id) {
+            continue;
+        }
+        let po = [f64::from(o.x), f64::from(o.y)];
+        let vo = [f64::from(o.vx), f64::from(o.vy)];
+        let d = (po[0] - pa[0]).hypot(po[1] - pa[1]);
+        let reach = if is_vru(o) { 40.0 } else { 60.0 };
+        if d < reach {
+            let r = ra + f64::from(o.width) / 2.0 + 0.2;
+            ttc = ttc.min(reward::ttc(pa, va, po, vo, r));
+        }
+        if !is_vru(o) && d < 20.0 {
+            if let Some(before) = prev.objects().iter().find(|p| p.id == o.id) {
+                if f64::from(o.speed()) - f64::from(before.speed()) < -3.0 * dt {
+                    hard += 1;
+                }
+            }
+        }
+        if contact == Contact::None && me.overlaps(&obb(o)) {
+            // From behind: the other is in the ego's rear half-plane and closing on it.
+            let rel = [po[0] - pa[0], po[1] - pa[1]];
+            let behind = rel[0] * ego.heading.cos() + rel[1] * ego.heading.sin() < 0.0;
+            let closing = (vo[0] - va[0]) * rel[0] + (vo[1] - va[1]) * rel[1] < 0.0;
+            contact = if behind && closing && !is_vru(o) {
+                Contact::RearEnded(o.id)
+            } else {
+                Contact::Collision(o.id)
+            };
+        }
+    }
+    let lateral = path.project([pa[0] as f32, pa[1] as f32]).lateral;
+    let info = CavStepInfo {
+        speed: ego.speed,
+        speed_limit,
+        jerk: (ego.accel - prev_accel) / dt,
+        ttc,
+        failed_to_yield: false,
+        hard_brakes_caused: hard,
+        finished: false,
+        collided: matches!(contact, Contact::Collision(_)),
+        off_road: f64::from(lateral).abs() > OFF_ROAD_M,
+        timed_out: false,
+    };
+    (info, contact)
+}
+
+/// How a replayed drive ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub enum ReplayOutcome {
+    /// Through the junction.
+    Through,
+    /// Collided (at fault).
+    Collision,
+    /// Left the road.
+    OffRoad,
+    /// Not through in time, or the recording ran out.
+    Timeout,
+}
+
+/// The result of one replayed drive.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct ReplayResult {
+    /// Sum of the step rewards (undiscounted).
+    pub ret: f64,
+    /// Steps driven.
+    pub steps: usize,
+    /// How it ended.
+    pub outcome: ReplayOutcome,
+    /// Replayed vehicles that ran into the ego from behind.
+    pub rear_ended: u32,
+}
+
+/// What drives the ego in [`rollout`]: the next state from the current one and the step's
+/// observation.
+trait Driver {
+    fn next(&mut self, k: usize, state: &EgoState, obs: &Observation) -> EgoState;
+}
+
+struct Recorded<'a>(&'a Scene);
+
+impl Driver for Recorded<'_> {
+    fn next(&mut self, k: usize, _: &EgoState, _: &Observation) -> EgoState {
+        self.0.states[k + 1]
+    }
+}
+
+struct Closed<P> {
+    policy: P,
+    params: VehicleParams,
+    dt: f64,
+}
+
+impl<P: FnMut(&Observation) -> [f64; 2]> Driver for Closed<P> {
+    fn next(&mut self, _: usize, s: &EgoState, obs: &Observation) -> EgoState {
+        let a = (self.policy)(obs);
+        let mut k = Kinematics {
+            pos: s.pos,
+            heading: s.heading,
+            speed: s.speed,
+            steer: s.steer,
+            accel: s.accel,
+            yaw_rate: 0.0,
+        };
+        k.step(&self.params, a[0], a[1], self.dt);
+        EgoState {
+            pos: k.pos,
+            heading: k.heading,
+            speed: k.speed,
+            accel: k.accel,
+            steer: k.steer,
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn rollout(
+    scene: &Scene,
+    frames: &[BevFrame],
+    map: &RouteMap,
+    w: &RewardWeights,
+    speed_limit: f64,
+    dt: f64,
+    limit: usize,
+    driver: &mut dyn Driver,
+    mut rewards: Option<&mut Vec<f64>>,
+) -> ReplayResult {
+    let size = (scene.length, scene.width);
+    let mut result = ReplayResult {
+        ret: 0.0,
+        steps: 0,
+        outcome: ReplayOutcome::Timeout,
+        rear_ended: 0,
+    };
+    let Some(path) = route_path(map, scene.route) else {
+        return result;
+    };
+    let mut ignore: Vec<u32> = Vec::new();
+    let mut state = scene.states[0];
+    for k in 0..limit {
+        let (Some(now), Some(next)) =
+            (frames.get(scene.first + k), frames.get(scene.first + k + 1))
+        else {
+            break; // the recording ran out: a timeout
+        };
+        let f = with_ego(now, scene.track_id, &state, size, &ignore);
+        let o = observe(
+            &f,
+            scene.track_id,
+            scene.route,
+            scene.role,
+            state.steer,
+            map,
+        )
+        .unwrap_or(Observation::ZERO);
+        let new = driver.next(k, &state, &o);
+        let (mut info, contact) = step_info(
+            now,
+            next,
+            scene.track_id,
+            &new,
+            state.accel,
+            size,
+            path,
+            speed_limit,
+            dt,
+            &ignore,
+        );
+        if let Contact::RearEnded(id) = contact {
+            result.rear_ended += 1;
+            ignore.push(id);
+        }
+        info.finished = !info.collided && !info.off_road && through(path, new.pos, scene.length);
+        let last = k + 1 == limit || frames.get(scene.first + k + 2).is_none();
+        let ends = info.finished || info.collided || info.off_road;
+        info.timed_out = last && !ends;
+        let r = reward::reward(w, &info);
+        result.ret += r;
+        result.steps = k + 1;
+        if let Some(out) = rewards.as_deref_mut() {
+            out.push(r);
+        }
+        state = new;
+        if ends {
+            result.outcome = if info.collided {
+                ReplayOutcome::Collision
+            } else if info.off_road {
+                ReplayOutcome::OffRoad
+            } else {
+                ReplayOutcome::Through
+            };
+            return result;
+        }
+    }
+    result
+}
+
+/// The recorded driver's drive scored by the same rules as a replayed policy's (module docs),
+/// with the reward of every step: `rewards[k]` is that of the step from state `k` to `k + 1`.
+/// It has fewer than [`Scene::steps`] entries only if the recorded drive ends early (a
+/// recorded collision, or leaving the road).
+pub fn human_drive(
+    scene: &Scene,
+    frames: &[BevFrame],
+    map: &RouteMap,
+    w: &RewardWeights,
+    speed_limit: f64,
+    dt: f64,
+) -> (ReplayResult, Vec<f64>) {
+    let mut rewards = Vec::with_capacity(scene.steps());
+    let r = rollout(
+        scene,
+        frames,
+        map,
+        w,
+        speed_limit,
+        dt,
+        scene.steps(),
+        &mut Recorded(scene),
+        Some(&mut rewards),
+    );
+    (r, rewards)
+}
+
+/// The policy `policy` (observation → `[m/s², rad/s]`) driving the scene's vehicle in a
+/// log-replay (module docs).
+pub fn replay(
+    scene: &Scene,
+    frames: &[BevFrame],
+    map: &RouteMap,
+    w: &RewardWeights,
+    speed_limit: f64,
+    dt: f64,
+    policy: impl FnMut(&Observation) -> [f64; 2],
+) -> ReplayResult {
+    let params = VehicleParams {
+        length: scene.length,
+        width: scene.width,
+        wheelbase: WHEELBASE_M,
+        ..VehicleParams::CAR
+    };
+    let limit = scene.steps() + (REPLAY_EXTRA_S / dt).round() as usize;
+    let mut driver = Closed { policy, params, dt };
+    rollout(
+        scene,
+        frames,
+        map,
+        w,
+        speed_limit,
+        dt,
+        limit,
+        &mut driver,
+        None,
+    )
+}

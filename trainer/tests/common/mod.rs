@@ -1,0 +1,52 @@
+//! Helpers shared by the trainer's integration tests: synthetic recordings from hil_sim (the
+//! `hil-sim dataset` path) and scratch directories.
+#![allow(dead_code)]
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use hil_sim::config::SimConfig;
+use hil_sim::episode::{self, Setup};
+use hil_sim::record::Recording;
+use weights::Role;
+
+/// A fresh directory for one test.
+pub fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("trainer-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// `secs` of cross4 traffic from `seed`, recorded (the `hil-sim dataset` path), with the role
+/// and route of every vehicle's movement.
+pub fn simulate(secs: f64, seed: u64) -> (Recording, HashMap<u32, (Role, u8, u8)>) {
+    let setup = Setup::new(hil_sim::map::load("cross4").unwrap(), SimConfig::default());
+    let sched =
+        hil_sim::scenario::background(&setup.map, &setup.cfg, secs, episode::sub_seed(seed, 1));
+    let mut world = hil_sim::world::World::new(
+        Arc::clone(&setup.map),
+        Arc::clone(&setup.info),
+        setup.cfg.clone(),
+        episode::sub_seed(seed, 4),
+    );
+    world.load_schedule(sched);
+    world.record();
+    let mut truth = HashMap::new();
+    while world.t < secs {
+        world.step(&[]);
+        for v in &world.vehicles {
+            let m = &setup.map.movements[v.movement];
+            truth.insert(v.id, (m.turn.role(), m.entry, m.exit));
+        }
+    }
+    let rec = Recording {
+        map: setup.map.name.clone(),
+        dt: setup.cfg.dt,
+        speed_limit: setup.map.speed_limit,
+        tracks: world.take_tracks(),
+        collision: None,
+    };
+    (rec, truth)
+}

@@ -1,0 +1,68 @@
+//! Scenes from a synthetic recording: every vehicle that drove through becomes one, the recorded
+//! driver's drive is scored as getting through, and replaying its own estimated actions on the
+//! bicycle model reproduces that drive (so estimation, replay and scoring agree).
+
+use hil_sim::dataset::{write_recording, DatasetMeta};
+use hil_sim::reward::RewardWeights;
+use trainer::scenes::{self, ReplayOutcome};
+use trainer::{frames, ind};
+
+mod common;
+
+#[test]
+fn recorded_drives_are_scenes_and_replaying_their_actions_reproduces_them() {
+    let (rec, truth) = common::simulate(240.0, 12);
+    let map = hil_sim::map::load("cross4").unwrap();
+    let routes = map.route_map().unwrap();
+    let dir = common::scratch("scenes");
+    write_recording(&dir, 3, &rec, &DatasetMeta::default()).unwrap();
+    let r = ind::read_recording(&dir, 3).unwrap();
+    let fs = frames::bev_frames(&r, 0.1, map.id, [0.0, 0.0]);
+    let (list, skipped) = scenes::scenes_of(&r, &fs, &routes, 0.1);
+    eprintln!("{} scenes, skipped {skipped:?}", list.len());
+    assert!(list.len() >= 25, "{} scenes", list.len());
+    assert!(
+        skipped.no_route + skipped.no_observation <= 2,
+        "{skipped:?}"
+    );
+    let w = RewardWeights::default();
+    let (mut through, mut close, mut reproduced) = (0, 0, 0);
+    for s in &list {
+        let &(role, entry, exit) = truth.get(&s.track_id).expect("a simulated vehicle");
+        assert_eq!(
+            (s.role, s.route),
+            (role, (entry, exit)),
+            "track {}",
+            s.track_id
+        );
+        assert_eq!(s.states.len(), s.actions.len() + 1);
+        let (human, rewards) = scenes::human_drive(s, &fs, &routes, &w, r.meta.speed_limit, 0.1);
+        assert_eq!(rewards.len(), human.steps);
+        assert!((rewards.iter().sum::<f64>() - human.ret).abs() < 1e-9);
+        through += usize::from(human.outcome == ReplayOutcome::Through);
+        // Open loop: the estimated actions, in order, through the bicycle model.
+        let mut k = 0;
+        let replayed = scenes::replay(s, &fs, &routes, &w, r.meta.speed_limit, 0.1, |_| {
+            let a = s.actions.get(k).copied().unwrap_or([0.0, 0.0]);
+            k += 1;
+            a
+        });
+        if replayed.outcome == ReplayOutcome::Through {
+            reproduced += 1;
+            let rel = (replayed.ret - human.ret).abs() / human.ret.abs().max(1.0);
+            close += usize::from(rel < 0.1 && replayed.steps.abs_diff(human.steps) <= 3);
+        }
+    }
+    eprintln!(
+        "{through} of {} recorded drives through; {reproduced} reproduced open loop, {close} \
+         within 10 % of the recorded return",
+        list.len()
+    );
+    assert_eq!(
+        through,
+        list.len(),
+        "every recorded drive scores as through"
+    );
+    assert!(reproduced * 10 >= list.len() * 9, "{reproduced} reproduced");
+    assert!(close * 10 >= list.len() * 8, "{close} close");
+}
