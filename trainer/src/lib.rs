@@ -12,8 +12,10 @@
 //! Still to come: transitions, CQL + BC (issue 5) and the online MAPPO stage (issue 6).
 #![warn(missing_docs)]
 
+pub mod cql;
 pub mod frames;
 pub mod ind;
 pub mod nn;
+pub mod plot;
 pub mod scenes;
 pub mod transitions;
