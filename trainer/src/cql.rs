@@ -36,13 +36,17 @@ use ndarray::{s, Array1, Array2, ArrayView2, Axis};
 use runtime::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{relu, relu_backward, tanh, tanh_backward, Adam, Linear, Params, Real};
+use crate::nn::{
+    flush_denormals, relu, relu_backward, tanh, tanh_backward, Adam, Linear, Params, Real,
+};
 
 /// Hyper-parameters of the offline stage (defaults: d3rlpy's CQL where it has one).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CqlConfig {
-    /// Actor learning rate (d3rlpy: 1e-4).
+    /// Actor learning rate (d3rlpy: 1e-4; 1e-3 here, because the time budget allows some
+    /// thousands of steps, not d3rlpy's hundreds of thousands, and cloning at 1e-4 had not
+    /// converged in them).
     pub actor_lr: f64,
     /// Critic learning rate (d3rlpy: 3e-4).
     pub critic_lr: f64,
@@ -58,7 +62,8 @@ pub struct CqlConfig {
     pub alpha_cql: f64,
     /// Uniform actions per observation in the conservative term.
     pub n_uniform: usize,
-    /// Policy actions per observation in the conservative term (d3rlpy draws 10 of each kind).
+    /// Policy actions per observation in the conservative term (d3rlpy draws 10 of each kind;
+    /// 2 + 2 here keep a step at ~65 ms, see the README).
     pub n_policy: usize,
     /// Standard deviation of the policy's samples, before the squash.
     pub policy_noise: f64,
@@ -66,14 +71,16 @@ pub struct CqlConfig {
     pub lambda_bc: f64,
     /// Divide the actor's Q term by its batch mean magnitude (TD3+BC).
     pub normalize_q: bool,
+    /// Steps at the start in which the actor learns by behaviour cloning alone while the
+    /// critics learn (the original CQL code's `policy_eval_start`): a random critic's gradient
+    /// would otherwise steer the actor away from the data before the critic means anything.
+    pub bc_warmup: usize,
     /// Global gradient-norm clip for each network.
     pub grad_clip: f64,
     /// Gradient steps per role.
     pub steps: usize,
     /// Log (and validate) every this many steps.
     pub log_every: usize,
-    /// Share of the data held out for validation (whole recordings when there are several).
-    pub val_fraction: f64,
     /// Threads for the twin critics' updates: 1 or 2 (the results are the same).
     pub threads: usize,
 }
@@ -81,22 +88,22 @@ pub struct CqlConfig {
 impl Default for CqlConfig {
     fn default() -> Self {
         CqlConfig {
-            actor_lr: 1e-4,
+            actor_lr: 1e-3,
             critic_lr: 3e-4,
             batch: 256,
             gamma: 0.99,
             tau: 0.005,
             hidden: vec![256, 256],
             alpha_cql: 5.0,
-            n_uniform: 4,
-            n_policy: 4,
+            n_uniform: 2,
+            n_policy: 2,
             policy_noise: 0.3,
             lambda_bc: 0.4,
             normalize_q: true,
+            bc_warmup: 500,
             grad_clip: 10.0,
             steps: 3000,
             log_every: 100,
-            val_fraction: 0.2,
             threads: 2,
         }
     }
@@ -168,9 +175,6 @@ impl CqlConfig {
         }
         if self.log_every == 0 {
             return bad("log_every", "must be ≥ 1");
-        }
-        if !(self.val_fraction.is_finite() && self.val_fraction > 0.0 && self.val_fraction < 1.0) {
-            return bad("val_fraction", "must be in (0, 1)");
         }
         Ok(())
     }
@@ -447,6 +451,7 @@ pub struct Cql {
     actor_opt: Adam<f32>,
     critic_opt: [Adam<f32>; 2],
     rng: Rng,
+    steps: usize,
 }
 
 const LOG_UNIFORM: f32 = -1.386_294_4; // log(1/4): the uniform density on [−1, 1]²
@@ -472,6 +477,7 @@ impl Cql {
             critics,
             targets,
             rng,
+            steps: 0,
         }
     }
 
@@ -545,12 +551,14 @@ impl Cql {
 
     /// One gradient step of both critics and the actor on `b`; the targets then follow.
     pub fn update(&mut self, b: &Batch) -> Losses {
+        flush_denormals();
         let m = self.cfg.n_uniform + self.cfg.n_policy;
         let y = self.target_q(b);
         let (acts, log_q) = self.sampled_actions(b);
         let alpha = self.cfg.alpha_cql as f32;
         let clip = self.cfg.grad_clip as f32;
         let step = |critic: &mut Critic<f32>, opt: &mut Adam<f32>| {
+            flush_denormals();
             critic.params.zero_grad();
             let pass = critic.forward(b.obs.view(), acts.clone(), 1 + m);
             let (td, cql, dq) = critic_loss(pass.q.view(), y.view(), log_q.view(), alpha);
@@ -593,7 +601,7 @@ impl Cql {
         let p0 = self.critics[0].forward(b.obs.view(), a.clone(), 1);
         let p1 = self.critics[1].forward(b.obs.view(), a.clone(), 1);
         let lambda_bc = self.cfg.lambda_bc as f32;
-        let parts = actor_loss(
+        let mut parts = actor_loss(
             p0.q.view(),
             p1.q.view(),
             a.view(),
@@ -601,6 +609,12 @@ impl Cql {
             self.cfg.normalize_q,
             lambda_bc,
         );
+        self.steps += 1;
+        if self.steps <= self.cfg.bc_warmup {
+            // Cloning only: no gradient through the critics.
+            parts.dq.iter_mut().for_each(|d| d.fill(0.0));
+            parts.loss = f64::from(lambda_bc) * parts.bc;
+        }
         // Critic gradients from this pass are scratch: they are zeroed before the critics'
         // next step.
         let da0 = self.critics[0].backward(b.obs.view(), &p0, parts.dq[0].view());

@@ -1,21 +1,30 @@
 //! Training of the RSU's role policies.
 //!
+//! The offline stage (issue 5), in data-flow order:
+//!
 //! - [`ind`]: the reader of inD-format recordings (the real dataset, and hil_sim's synthetic
-//!   ones), the first step of the offline stage (issue 5).
+//!   ones).
 //! - [`frames`]: tracks resampled to 10 Hz, vehicles' roles from their paths, and the BEV frames
 //!   the runtime's observation builder reads.
-//! - [`nn`]: the layer library on `ndarray` (Linear, ReLU, tanh, MSE, Huber, Adam so far), each
-//!   layer with its backward pass and a finite-difference gradient test.
 //! - [`transitions`]: actions estimated from consecutive states, the route a track follows, and
-//!   its observations built with the runtime's builder.
+//!   observations built with the runtime's builder.
+//! - [`scenes`]: one recorded vehicle's pass through the junction with the reward of every step
+//!   (hil_sim's reward function), and the log-replay in which a policy drives it instead.
+//! - [`nn`]: the layer library on `ndarray` (Linear, LayerNorm, masked multi-head attention,
+//!   ReLU, tanh, MSE, Huber, logsumexp, softmax, Gaussian log-probability and entropy, Adam),
+//!   each layer with its backward pass and a finite-difference gradient test.
+//! - [`cql`]: conservative Q-learning with behaviour cloning for one role (paper eqs. 5–6).
+//! - [`offline`]: the stage end to end — data split, training, export to weight files, and
+//!   `reward_vs_dataset_pct`; [`plot`] draws its curves. The binary `rsu-train offline` runs it.
 //!
-//! Still to come: transitions, CQL + BC (issue 5) and the online MAPPO stage (issue 6).
+//! Still to come: the online MAPPO stage (issue 6).
 #![warn(missing_docs)]
 
 pub mod cql;
 pub mod frames;
 pub mod ind;
 pub mod nn;
+pub mod offline;
 pub mod plot;
 pub mod scenes;
 pub mod transitions;

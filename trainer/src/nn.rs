@@ -88,6 +88,28 @@ impl<F: Real> Default for Params<F> {
     }
 }
 
+/// Sets the calling thread's floating-point unit to flush subnormal results and inputs to zero
+/// (x86-64's FTZ and DAZ bits of MXCSR; a no-op elsewhere). Training produces subnormal numbers
+/// (the conservative term's softmax weights of far-from-best actions, gradients through dead
+/// units), and every operation on one costs ~100 cycles; without this the CQL step slowed
+/// down by half over a run. Values below 1.2e-38 become 0, which no update notices. Call it at
+/// the start of every thread that trains (it is per thread).
+pub fn flush_denormals() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[allow(deprecated)]
+        use std::arch::x86_64::{_mm_getcsr, _mm_setcsr};
+        const FTZ: u32 = 1 << 15;
+        const DAZ: u32 = 1 << 6;
+        // SAFETY: SSE is part of the x86-64 baseline; setting FTZ and DAZ changes only how
+        // this thread rounds subnormal floats, no memory is touched.
+        #[allow(deprecated)]
+        unsafe {
+            _mm_setcsr(_mm_getcsr() | FTZ | DAZ)
+        };
+    }
+}
+
 /// A fully connected layer `y = x Wᵀ + b` over a batch (rows), with `W` of shape
 /// `[out, in]` stored row-major in the parameter buffer, then `b`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -261,10 +283,20 @@ impl<F: Real> Adam<F> {
         self.t += 1;
         let c1 = F::one() - self.beta1.powi(self.t);
         let c2 = F::one() - self.beta2.powi(self.t);
+        // Moments of parameters whose gradient stays zero (a dead ReLU unit) decay towards
+        // subnormal numbers, which are ~100× slower to compute with; below `tiny` they are
+        // flushed to zero, which changes no update by more than that amount.
+        let tiny = F::min_positive_value() * real::<F>(1e6);
         for i in 0..n {
             let g = params.grad[i];
             self.m[i] = self.beta1 * self.m[i] + (F::one() - self.beta1) * g;
             self.v[i] = self.beta2 * self.v[i] + (F::one() - self.beta2) * g * g;
+            if self.m[i].abs() < tiny {
+                self.m[i] = F::zero();
+            }
+            if self.v[i] < tiny {
+                self.v[i] = F::zero();
+            }
             let mh = self.m[i] / c1;
             let vh = self.v[i] / c2;
             params.data[i] -= self.lr * mh / (vh.sqrt() + self.eps);

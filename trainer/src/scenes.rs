@@ -57,7 +57,7 @@ use hil_sim::reward::{self, CavStepInfo, RewardWeights};
 use hil_sim::vehicle::{Kinematics, VehicleParams};
 
 use crate::frames;
-use crate::ind::IndRecording;
+use crate::ind::{IndRecording, TrackState};
 use crate::transitions::{self, observe, ActionLimits};
 
 /// Time a replayed policy may take beyond the recorded driver's, s.
@@ -568,4 +568,97 @@ pub fn replay(
         &mut driver,
         None,
     )
+}
+
+/// A copy of `scene` from step `k0` on, displaced sideways by `d0` m (left positive) and
+/// turned by `e0` rad from the recorded heading there, that blends back onto the recorded path
+/// over the next `blend_m` m driven — the "synthesized perturbations" of ChauffeurNet (Bansal
+/// et al. 2018), which show a cloned policy how to recover from the drift that recordings of
+/// good drivers never contain.
+///
+/// The offset `d(s)` along the distance driven `s` is a quintic Hermite curve from `d0` with
+/// slope `tan e0` and no curvature to 0 with no slope and no curvature at `s = blend_m`; the
+/// position is the recorded one plus `d(s)` along the recorded heading's left normal, the
+/// heading the recorded one plus `atan d'(s)`, the speed the recorded one. Zero curvature at
+/// both ends keeps the steering angle continuous where the copy leaves and rejoins the
+/// recording: the copy starts with the recorded steering angle, so the correction shows in the
+/// steering *rate*, the action the policy controls. Steering angles and actions are estimated
+/// from the new states exactly as for a recorded track. `None` if less than `blend_m` m of the
+/// scene is left after `k0`.
+pub fn perturbed(
+    scene: &Scene,
+    k0: usize,
+    d0: f64,
+    e0: f64,
+    blend_m: f64,
+    dt: f64,
+) -> Option<Scene> {
+    let rec = scene.states.get(k0..)?;
+    let mut s = 0.0;
+    let mut dist = Vec::with_capacity(rec.len());
+    for (i, st) in rec.iter().enumerate() {
+        if i > 0 {
+            s += (st.pos[0] - rec[i - 1].pos[0]).hypot(st.pos[1] - rec[i - 1].pos[1]);
+        }
+        dist.push(s);
+    }
+    if s < blend_m || rec.len() < 3 {
+        return None;
+    }
+    let m0 = e0.tan() * blend_m;
+    let offset = |s: f64| {
+        if s >= blend_m {
+            return (0.0, 0.0);
+        }
+        let u = s / blend_m;
+        let (u2, u3, u4, u5) = (u * u, u * u * u, u * u * u * u, u * u * u * u * u);
+        let d = d0 * (1.0 - 10.0 * u3 + 15.0 * u4 - 6.0 * u5)
+            + m0 * (u - 6.0 * u3 + 8.0 * u4 - 3.0 * u5);
+        let slope = (d0 * (-30.0 * u2 + 60.0 * u3 - 30.0 * u4)
+            + m0 * (1.0 - 18.0 * u2 + 32.0 * u3 - 15.0 * u4))
+            / blend_m;
+        (d, slope)
+    };
+    let track: Vec<TrackState> = rec
+        .iter()
+        .zip(&dist)
+        .map(|(st, &s)| {
+            let (d, slope) = offset(s);
+            let (sin, cos) = st.heading.sin_cos();
+            let heading = st.heading + slope.atan();
+            TrackState {
+                frame: 0,
+                x: st.pos[0] - sin * d,
+                y: st.pos[1] + cos * d,
+                heading,
+                vx: st.speed * heading.cos(),
+                vy: st.speed * heading.sin(),
+                ax: 0.0,
+                ay: 0.0,
+            }
+        })
+        .collect();
+    let (steer, actions) =
+        transitions::estimate_actions(&track, dt, WHEELBASE_M, &ActionLimits::default());
+    let states = track
+        .iter()
+        .enumerate()
+        .map(|(i, t)| EgoState {
+            pos: [t.x, t.y],
+            heading: t.heading,
+            speed: rec[i].speed,
+            accel: if i > 0 {
+                actions[i - 1][0]
+            } else {
+                rec[0].accel
+            },
+            steer: steer[i],
+        })
+        .collect();
+    Some(Scene {
+        first: scene.first + k0,
+        states,
+        actions,
+        ..scene.clone()
+    })
 }

@@ -66,3 +66,53 @@ fn recorded_drives_are_scenes_and_replaying_their_actions_reproduces_them() {
     assert!(reproduced * 10 >= list.len() * 9, "{reproduced} reproduced");
     assert!(close * 10 >= list.len() * 8, "{close} close");
 }
+
+/// A perturbed copy starts displaced and turned as asked, is back on the recorded path after
+/// the blend distance, and its own estimated actions, replayed open loop, drive it back too.
+#[test]
+fn perturbed_copies_start_off_the_path_and_rejoin_it() {
+    let (rec, _) = common::simulate(180.0, 13);
+    let map = hil_sim::map::load("cross4").unwrap();
+    let routes = map.route_map().unwrap();
+    let dir = common::scratch("perturbed");
+    write_recording(&dir, 5, &rec, &DatasetMeta::default()).unwrap();
+    let r = ind::read_recording(&dir, 5).unwrap();
+    let fs = frames::bev_frames(&r, 0.1, map.id, [0.0, 0.0]);
+    let (list, _) = scenes::scenes_of(&r, &fs, &routes, 0.1);
+    let w = RewardWeights::default();
+    let mut checked = 0;
+    for s in &list {
+        let path =
+            runtime::geometry::JunctionGeometry::route(&routes, s.route.0, s.route.1).unwrap();
+        let lateral = |p: [f64; 2]| f64::from(path.project([p[0] as f32, p[1] as f32]).lateral);
+        let Some(p) = scenes::perturbed(s, 5, 0.8, -0.1, 20.0, 0.1) else {
+            continue;
+        };
+        checked += 1;
+        assert_eq!(p.first, s.first + 5);
+        assert_eq!(p.states.len(), s.states.len() - 5);
+        let d = lateral(p.states[0].pos) - lateral(s.states[5].pos);
+        assert!((d - 0.8).abs() < 0.05, "starts 0.8 m to the left: {d}");
+        let dh = hil_sim::geom::wrap(p.states[0].heading - s.states[5].heading);
+        assert!((dh + 0.1).abs() < 1e-9, "turned by -0.1 rad: {dh}");
+        let back = p.states.last().unwrap();
+        let orig = s.states.last().unwrap();
+        assert!(
+            (back.pos[0] - orig.pos[0]).hypot(back.pos[1] - orig.pos[1]) < 1e-9,
+            "on the recorded path at the end"
+        );
+        let mut k = 0;
+        let replayed = scenes::replay(&p, &fs, &routes, &w, r.meta.speed_limit, 0.1, |_| {
+            let a = p.actions.get(k).copied().unwrap_or([0.0, 0.0]);
+            k += 1;
+            a
+        });
+        assert_ne!(
+            replayed.outcome,
+            scenes::ReplayOutcome::OffRoad,
+            "track {}",
+            s.track_id
+        );
+    }
+    assert!(checked >= 15, "{checked} copies checked");
+}

@@ -1,0 +1,652 @@
+//! The offline stage end to end (issue 5): recordings → scenes → per-role transitions → CQL + BC
+//! ([`crate::cql`]) → weight files, with the training log and the "policy reward vs dataset
+//! behaviour" measurement.
+//!
+//! # Data
+//!
+//! Every recording in the data directory is read ([`crate::ind`]), resampled to 10 Hz and turned
+//! into BEV frames; every vehicle that drives through the junction is a [`Scene`]. A scene of
+//! `n` steps gives `n` transitions `(o_k, â_k, r_k, o_{k+1}, d_k)`: observations from the
+//! runtime's builder, the estimated action normalised to `[−1, 1]²`, the reward of the step
+//! ([`scenes::human_drive`], hil_sim's reward function), and `d = 1` on the last one.
+//!
+//! **Validation split.** With two or more recordings, the last `⌈val_fraction · n⌉` of them (by
+//! id) are held out whole; with one recording, the scenes that start last (the final
+//! `val_fraction` of them) are. Validation transitions give the logged validation metrics;
+//! validation scenes give `reward_vs_dataset_pct`.
+//!
+//! # `reward_vs_dataset_pct`
+//!
+//! Per role, over the held-out scenes whose recorded drive gets through: the policy — the
+//! exported weight file run by the runtime's own forward pass ([`runtime::policy::Policy`]) —
+//! drives the scene's vehicle in a log-replay ([`scenes::replay`]), and its return (the
+//! undiscounted sum of rewards) is compared with the recorded driver's return in the same scene
+//! scored by the same code: `100 · Σ policy return / Σ recorded return`. The 95 % interval is a
+//! paired percentile bootstrap over scenes (2,000 resamples, seeded). Both returns count every
+//! term of the reward except "failed to yield" (a recording has no right-of-way; see
+//! [`crate::scenes`]).
+
+use std::path::Path;
+use std::time::Instant;
+
+use ndarray::{Array1, Array2};
+use runtime::geometry::RouteMap;
+use runtime::obs::{Observation, OBS_DIM};
+use runtime::policy::{Action, Architecture, Policy};
+use runtime::rng::Rng;
+use runtime::wire::BevFrame;
+use serde::Serialize;
+use weights::{Role, WeightFile};
+
+use hil_sim::reward::RewardWeights;
+
+use crate::cql::{Actor, Batch, Cql, CqlConfig, Losses};
+use crate::frames;
+use crate::ind;
+use crate::scenes::{self, ReplayOutcome, Scene, Skipped};
+use crate::transitions::{observe, ActionLimits};
+
+/// The step of the offline data, s (the RSU's 10 Hz).
+pub const DT: f64 = 0.1;
+/// Bootstrap resamples for the interval of `reward_vs_dataset_pct`.
+pub const BOOTSTRAP: usize = 2000;
+/// Validation transitions used for each logged validation metric (the first ones).
+pub const VAL_SAMPLE: usize = 4096;
+
+/// Why the offline stage could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum OfflineError {
+    /// The data directory could not be listed.
+    #[error("cannot list {dir}: {source}")]
+    List {
+        /// The directory.
+        dir: String,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+    /// No recording in the directory.
+    #[error("no inD recordings (NN_tracks.csv with its two meta files) in {0}")]
+    NoRecordings(String),
+    /// A recording could not be read.
+    #[error(transparent)]
+    Read(#[from] ind::IndError),
+    /// A role has no training transitions.
+    #[error(
+        "no {role} transitions to train on ({train} train, {val} validation): record more \
+         minutes of traffic"
+    )]
+    NoTransitions {
+        /// The role.
+        role: Role,
+        /// Training transitions.
+        train: usize,
+        /// Validation transitions.
+        val: usize,
+    },
+    /// The configuration was refused.
+    #[error(transparent)]
+    Config(#[from] crate::cql::ConfigError),
+    /// A weight file could not be written.
+    #[error("weight file for {role}: {error}")]
+    Export {
+        /// The role.
+        role: Role,
+        /// Why.
+        error: weights::WeightsError,
+    },
+}
+
+/// How the offline data is assembled.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    /// Share held out for validation (whole recordings when there are several, module docs).
+    pub val_fraction: f64,
+    /// Perturbed copies of every training scene ([`scenes::perturbed`]); 0 turns them off.
+    pub perturbations: usize,
+    /// Largest sideways displacement of a copy, m (uniform in ±).
+    pub lateral_m: f64,
+    /// Largest heading error of a copy, rad (uniform in ±).
+    pub heading_rad: f64,
+    /// Distance over which a copy blends back onto the recorded path, m.
+    pub blend_m: f64,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        DataConfig {
+            val_fraction: 0.2,
+            perturbations: 4,
+            lateral_m: 1.0,
+            heading_rad: 0.15,
+            blend_m: 20.0,
+        }
+    }
+}
+
+impl DataConfig {
+    /// Checks every field's range.
+    pub fn validate(&self) -> Result<(), crate::cql::ConfigError> {
+        let bad = |field, rule| Err(crate::cql::ConfigError { field, rule });
+        if !(self.val_fraction.is_finite() && self.val_fraction > 0.0 && self.val_fraction < 1.0) {
+            return bad("data.val_fraction", "must be in (0, 1)");
+        }
+        if self.perturbations > 16 {
+            return bad("data.perturbations", "must be 0 to 16");
+        }
+        if !(self.lateral_m.is_finite() && (0.0..=3.0).contains(&self.lateral_m)) {
+            return bad(
+                "data.lateral_m",
+                "must be in [0, 3] (beyond is off the road)",
+            );
+        }
+        if !(self.heading_rad.is_finite() && (0.0..=0.5).contains(&self.heading_rad)) {
+            return bad("data.heading_rad", "must be in [0, 0.5]");
+        }
+        if !(self.blend_m.is_finite() && self.blend_m >= 2.0 && self.blend_m <= 100.0) {
+            return bad("data.blend_m", "must be in [2, 100]");
+        }
+        Ok(())
+    }
+}
+
+/// Transitions of one role, flat.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RoleData {
+    /// Observations, `OBS_DIM` per transition.
+    pub obs: Vec<f32>,
+    /// Normalised actions, 2 per transition.
+    pub act: Vec<f32>,
+    /// Rewards.
+    pub rew: Vec<f32>,
+    /// Next observations.
+    pub next: Vec<f32>,
+    /// 1 on a scene's last transition.
+    pub done: Vec<f32>,
+}
+
+impl RoleData {
+    /// Number of transitions.
+    pub fn len(&self) -> usize {
+        self.rew.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.rew.is_empty()
+    }
+
+    fn push(&mut self, o: &Observation, a: [f32; 2], r: f32, next: &Observation, done: bool) {
+        self.obs.extend_from_slice(&o.values);
+        self.act.extend_from_slice(&a);
+        self.rew.push(r);
+        self.next.extend_from_slice(&next.values);
+        self.done.push(if done { 1.0 } else { 0.0 });
+    }
+
+    /// The transitions at `rows`.
+    pub fn batch(&self, rows: &[usize]) -> Batch {
+        let n = rows.len();
+        let obs = Array2::from_shape_fn((n, OBS_DIM), |(i, j)| self.obs[rows[i] * OBS_DIM + j]);
+        let next = Array2::from_shape_fn((n, OBS_DIM), |(i, j)| self.next[rows[i] * OBS_DIM + j]);
+        let act = Array2::from_shape_fn((n, 2), |(i, j)| self.act[rows[i] * 2 + j]);
+        Batch {
+            obs,
+            act,
+            rew: Array1::from_shape_fn(n, |i| self.rew[rows[i]]),
+            next,
+            done: Array1::from_shape_fn(n, |i| self.done[rows[i]]),
+        }
+    }
+
+    /// The observation of transition `i`.
+    pub fn observation(&self, i: usize) -> Observation {
+        let mut o = Observation::ZERO;
+        o.values
+            .copy_from_slice(&self.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+        o
+    }
+}
+
+/// One recording's frames, kept for replaying its scenes.
+#[derive(Clone, Debug)]
+pub struct RecordingFrames {
+    /// Its id.
+    pub id: u32,
+    /// Its frames at [`DT`].
+    pub frames: Vec<BevFrame>,
+    /// Its speed limit, m/s.
+    pub speed_limit: f64,
+}
+
+/// Everything the offline stage trains and validates on.
+#[derive(Clone, Debug)]
+pub struct OfflineData {
+    /// The recordings' frames.
+    pub recordings: Vec<RecordingFrames>,
+    /// Training transitions per role (`Role as usize`).
+    pub train: [RoleData; 3],
+    /// Validation transitions per role.
+    pub val: [RoleData; 3],
+    /// Held-out scenes: (index into `recordings`, scene).
+    pub val_scenes: Vec<(usize, Scene)>,
+    /// Scenes used for training.
+    pub train_scenes: usize,
+    /// Perturbed copies of them added to the training data.
+    pub perturbed_scenes: usize,
+    /// Tracks that gave no scene, and why.
+    pub skipped: Skipped,
+    /// How the split was made: `"recordings"` or `"scenes"`.
+    pub split: &'static str,
+    /// Seconds of recording read.
+    pub recorded_s: f64,
+}
+
+fn normalise(a: [f64; 2], l: &ActionLimits) -> [f32; 2] {
+    let mut out = [0.0f32; 2];
+    for i in 0..2 {
+        out[i] = (2.0 * (a[i] - l.low[i]) / (l.high[i] - l.low[i]) - 1.0).clamp(-1.0, 1.0) as f32;
+    }
+    out
+}
+
+fn push_scene(
+    out: &mut RoleData,
+    scene: &Scene,
+    frames: &[BevFrame],
+    map: &RouteMap,
+    rewards: &[f64],
+) {
+    let limits = ActionLimits::default();
+    let size = (scene.length, scene.width);
+    let at = |k: usize| {
+        let state = scene.states.get(k)?;
+        let f = scenes::with_ego(
+            frames.get(scene.first + k)?,
+            scene.track_id,
+            state,
+            size,
+            &[],
+        );
+        observe(
+            &f,
+            scene.track_id,
+            scene.route,
+            scene.role,
+            state.steer,
+            map,
+        )
+    };
+    for (k, &r) in rewards.iter().enumerate() {
+        let Some(o) = at(k) else { continue };
+        let last = k + 1 == rewards.len();
+        let next = at(k + 1).unwrap_or(Observation::ZERO);
+        out.push(
+            &o,
+            normalise(scene.actions[k], &limits),
+            r as f32,
+            &next,
+            last,
+        );
+    }
+}
+
+/// Reads every recording in `dir` and builds the per-role transitions and the held-out scenes
+/// (module docs), on junction `map` (id `map_id`, centre `centre`); `seed` draws the
+/// perturbed copies.
+pub fn load(
+    dir: &Path,
+    map: &RouteMap,
+    map_id: u32,
+    centre: [f64; 2],
+    weights: &RewardWeights,
+    cfg: &DataConfig,
+    seed: u64,
+) -> Result<OfflineData, OfflineError> {
+    cfg.validate()?;
+    let val_fraction = cfg.val_fraction;
+    let mut rng = Rng::new(seed ^ 0xda7a);
+    let ids = ind::recording_ids(dir).map_err(|source| OfflineError::List {
+        dir: dir.display().to_string(),
+        source,
+    })?;
+    if ids.is_empty() {
+        return Err(OfflineError::NoRecordings(dir.display().to_string()));
+    }
+    let n_val_recs = if ids.len() >= 2 {
+        ((ids.len() as f64 * val_fraction).ceil() as usize).clamp(1, ids.len() - 1)
+    } else {
+        0
+    };
+    let mut data = OfflineData {
+        recordings: Vec::new(),
+        train: Default::default(),
+        val: Default::default(),
+        val_scenes: Vec::new(),
+        train_scenes: 0,
+        perturbed_scenes: 0,
+        skipped: Skipped::default(),
+        split: if n_val_recs > 0 {
+            "recordings"
+        } else {
+            "scenes"
+        },
+        recorded_s: 0.0,
+    };
+    for (r, &id) in ids.iter().enumerate() {
+        let rec = ind::read_recording(dir, id)?;
+        data.recorded_s += rec.meta.duration;
+        let frames = frames::bev_frames(&rec, DT, map_id, centre);
+        let (mut list, skipped) = scenes::scenes_of(&rec, &frames, map, DT);
+        data.skipped.add(&skipped);
+        list.sort_by_key(|s| (s.first, s.track_id));
+        let held_out_from = if n_val_recs > 0 {
+            if r >= ids.len() - n_val_recs {
+                0
+            } else {
+                list.len()
+            }
+        } else {
+            list.len() - (list.len() as f64 * val_fraction).ceil() as usize
+        };
+        for (i, scene) in list.into_iter().enumerate() {
+            let (drive, rewards) =
+                scenes::human_drive(&scene, &frames, map, weights, rec.meta.speed_limit, DT);
+            let role = scene.role as usize;
+            if i >= held_out_from {
+                push_scene(&mut data.val[role], &scene, &frames, map, &rewards);
+                if drive.outcome == ReplayOutcome::Through {
+                    data.val_scenes.push((data.recordings.len(), scene));
+                }
+            } else {
+                push_scene(&mut data.train[role], &scene, &frames, map, &rewards);
+                data.train_scenes += 1;
+                for _ in 0..cfg.perturbations {
+                    let k0 = rng.below(scene.states.len() as u64) as usize;
+                    let d0 = rng.range(-cfg.lateral_m, cfg.lateral_m);
+                    let e0 = rng.range(-cfg.heading_rad, cfg.heading_rad);
+                    if let Some(p) = scenes::perturbed(&scene, k0, d0, e0, cfg.blend_m, DT) {
+                        let (_, r) = scenes::human_drive(
+                            &p,
+                            &frames,
+                            map,
+                            weights,
+                            rec.meta.speed_limit,
+                            DT,
+                        );
+                        push_scene(&mut data.train[role], &p, &frames, map, &r);
+                        data.perturbed_scenes += 1;
+                    }
+                }
+            }
+        }
+        data.recordings.push(RecordingFrames {
+            id,
+            frames,
+            speed_limit: rec.meta.speed_limit,
+        });
+    }
+    for role in Role::ALL {
+        let (t, v) = (&data.train[role as usize], &data.val[role as usize]);
+        if t.is_empty() {
+            return Err(OfflineError::NoTransitions {
+                role,
+                train: t.len(),
+                val: v.len(),
+            });
+        }
+    }
+    Ok(data)
+}
+
+/// One row of a role's training log.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct LogRow {
+    /// Gradient steps done.
+    pub step: usize,
+    /// The losses of the last step.
+    #[serde(flatten)]
+    pub losses: Losses,
+    /// Validation: `mean ‖π(o) − â‖²` on held-out transitions (normalised units).
+    pub val_action_mse: f64,
+    /// Validation: mean absolute acceleration error, m/s².
+    pub val_accel_mae: f64,
+}
+
+/// The CSV header of a training log.
+pub const LOG_COLUMNS: &str =
+    "step,q1_loss,q2_loss,cql,bc,actor_loss,q_mean,val_action_mse,val_accel_mae";
+
+impl LogRow {
+    /// The row as CSV (the columns of [`LOG_COLUMNS`]).
+    pub fn csv(&self) -> String {
+        let l = &self.losses;
+        format!(
+            "{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}",
+            self.step,
+            l.q1_loss,
+            l.q2_loss,
+            l.cql,
+            l.bc,
+            l.actor_loss,
+            l.q_mean,
+            self.val_action_mse,
+            self.val_accel_mae
+        )
+    }
+}
+
+fn validate(actor: &Actor<f32>, val: &RoleData, train: &RoleData) -> (f64, f64) {
+    let data = if val.is_empty() { train } else { val };
+    let rows: Vec<usize> = (0..data.len().min(VAL_SAMPLE)).collect();
+    let b = data.batch(&rows);
+    let a = actor.act(b.obs.clone());
+    let l = ActionLimits::default();
+    let span = (l.high[0] - l.low[0]) / 2.0;
+    let n = rows.len().max(1) as f64;
+    let mut mse = 0.0;
+    let mut mae = 0.0;
+    for i in 0..rows.len() {
+        for j in 0..2 {
+            let d = f64::from(a[[i, j]] - b.act[[i, j]]);
+            mse += d * d;
+        }
+        mae += f64::from(a[[i, 0]] - b.act[[i, 0]]).abs() * span;
+    }
+    (mse / n, mae / n)
+}
+
+/// A seed for one role from the run's seed.
+pub fn role_seed(seed: u64, role: Role) -> u64 {
+    runtime::rng::Rng::new(seed ^ (0x0ff1_1e00 + role as u64)).next_u64()
+}
+
+/// Trains one role for `cfg.steps` steps; `progress(step)` is called after every step. Returns
+/// the learner and its log (a row every `log_every` steps and after the last).
+pub fn train_role(
+    role: Role,
+    data: &OfflineData,
+    cfg: &CqlConfig,
+    seed: u64,
+    mut progress: impl FnMut(usize, &Losses),
+) -> (Cql, Vec<LogRow>) {
+    let train = &data.train[role as usize];
+    let val = &data.val[role as usize];
+    let mut learner = Cql::new(cfg.clone(), OBS_DIM, role_seed(seed, role));
+    let mut log = Vec::new();
+    let mut rows = vec![0usize; cfg.batch];
+    for step in 1..=cfg.steps {
+        let n = train.len() as u64;
+        for r in rows.iter_mut() {
+            *r = learner.rng().below(n) as usize;
+        }
+        let b = train.batch(&rows);
+        let losses = learner.update(&b);
+        progress(step, &losses);
+        if step % cfg.log_every == 0 || step == cfg.steps {
+            let (val_action_mse, val_accel_mae) = validate(&learner.actor, val, train);
+            log.push(LogRow {
+                step,
+                losses,
+                val_action_mse,
+                val_accel_mae,
+            });
+        }
+    }
+    (learner, log)
+}
+
+/// The actor as a weight file for `role`: the deployed layout without the attention branch.
+/// The parameter buffer is already in the file's order (trunk layers, then head; `W`
+/// row-major, then `b`), so this is a copy.
+pub fn export(actor: &Actor<f32>, role: Role, hidden: &[usize]) -> WeightFile {
+    let l = ActionLimits::default();
+    let arch = Architecture {
+        hidden: hidden.iter().map(|&w| w as u32).collect(),
+        d_model: 0,
+        heads: 0,
+        action_low: [l.low[0] as f32, l.low[1] as f32],
+        action_high: [l.high[0] as f32, l.high[1] as f32],
+    };
+    let mut file = WeightFile::zeros(arch.header(role));
+    let mut at = 0;
+    for t in &mut file.tensors {
+        let n = t.data.len();
+        t.data.copy_from_slice(&actor.params.data[at..at + n]);
+        at += n;
+    }
+    debug_assert_eq!(at, actor.params.data.len());
+    file
+}
+
+/// The trainer's own forward pass in physical units (`[m/s², rad/s]`), for the parity test.
+pub fn actor_actions(actor: &Actor<f32>, obs: &[Observation]) -> Vec<[f32; 2]> {
+    let o = Array2::from_shape_fn((obs.len(), OBS_DIM), |(i, j)| obs[i].values[j]);
+    let a = actor.act(o);
+    let l = ActionLimits::default();
+    (0..obs.len())
+        .map(|i| {
+            let mut out = [0.0f32; 2];
+            for j in 0..2 {
+                let (lo, hi) = (l.low[j] as f32, l.high[j] as f32);
+                out[j] = lo + (a[[i, j]] + 1.0) / 2.0 * (hi - lo);
+            }
+            out
+        })
+        .collect()
+}
+
+/// `reward_vs_dataset_pct` of one role and what it comes from (module docs).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct RewardVsDataset {
+    /// Held-out scenes replayed.
+    pub scenes: usize,
+    /// `100 · Σ policy / Σ recorded`, `None` without scenes or with a recorded sum ≤ 0.
+    pub pct: Option<f64>,
+    /// Its 95 % paired-bootstrap interval.
+    pub ci95: Option<[f64; 2]>,
+    /// Mean return of the recorded drivers.
+    pub recorded_mean_return: f64,
+    /// Mean return of the policy.
+    pub policy_mean_return: f64,
+    /// Policy drives that got through.
+    pub through: usize,
+    /// … that collided (at fault).
+    pub collisions: usize,
+    /// … that left the road.
+    pub off_road: usize,
+    /// … that timed out.
+    pub timeouts: usize,
+    /// Replayed vehicles that ran into the policy's car from behind.
+    pub rear_ended: u32,
+    /// Mean steps the recorded drivers took, and the policy's drives that got through.
+    pub recorded_mean_steps: f64,
+    /// Mean steps of the policy's drives that got through.
+    pub policy_mean_steps: f64,
+    /// Steps where the runtime refused to run the policy (the CAV then brakes at 2.5 m/s²).
+    pub policy_errors: usize,
+}
+
+fn ratio_ci(pairs: &[(f64, f64)], seed: u64) -> (Option<f64>, Option<[f64; 2]>) {
+    let ratio = |idx: &mut dyn Iterator<Item = usize>| {
+        let (mut p, mut h) = (0.0, 0.0);
+        for i in idx {
+            p += pairs[i].0;
+            h += pairs[i].1;
+        }
+        (h > 0.0).then(|| 100.0 * p / h)
+    };
+    let Some(point) = ratio(&mut (0..pairs.len())) else {
+        return (None, None);
+    };
+    let mut rng = Rng::new(seed);
+    let n = pairs.len() as u64;
+    let mut boots: Vec<f64> = (0..BOOTSTRAP)
+        .filter_map(|_| ratio(&mut (0..pairs.len()).map(|_| rng.below(n) as usize)))
+        .collect();
+    boots.sort_by(f64::total_cmp);
+    if boots.is_empty() {
+        return (Some(point), None);
+    }
+    let q = |p: f64| boots[((boots.len() - 1) as f64 * p).round() as usize];
+    (Some(point), Some([q(0.025), q(0.975)]))
+}
+
+/// Replays every held-out scene of `role` with `policy` (the runtime's forward pass on an
+/// exported file) against its recorded driver (module docs).
+pub fn reward_vs_dataset(
+    data: &OfflineData,
+    map: &RouteMap,
+    weights: &RewardWeights,
+    role: Role,
+    policy: &mut Policy,
+    seed: u64,
+) -> RewardVsDataset {
+    let mut out = RewardVsDataset::default();
+    let mut pairs = Vec::new();
+    let mut through_steps = 0usize;
+    let mut recorded_steps = 0usize;
+    for (r, scene) in data.val_scenes.iter().filter(|(_, s)| s.role == role) {
+        let rec = &data.recordings[*r];
+        let (human, _) = scenes::human_drive(scene, &rec.frames, map, weights, rec.speed_limit, DT);
+        let mut errors = 0;
+        let drive = scenes::replay(scene, &rec.frames, map, weights, rec.speed_limit, DT, |o| {
+            let mut a = [Action::default()];
+            match policy.forward(std::slice::from_ref(o), &mut a) {
+                Ok(()) => [f64::from(a[0].accel), f64::from(a[0].steer_rate)],
+                Err(_) => {
+                    errors += 1;
+                    [-2.5, 0.0]
+                }
+            }
+        });
+        out.policy_errors += errors;
+        out.scenes += 1;
+        out.rear_ended += drive.rear_ended;
+        recorded_steps += human.steps;
+        match drive.outcome {
+            ReplayOutcome::Through => {
+                out.through += 1;
+                through_steps += drive.steps;
+            }
+            ReplayOutcome::Collision => out.collisions += 1,
+            ReplayOutcome::OffRoad => out.off_road += 1,
+            ReplayOutcome::Timeout => out.timeouts += 1,
+        }
+        pairs.push((drive.ret, human.ret));
+    }
+    if out.scenes > 0 {
+        let n = out.scenes as f64;
+        out.recorded_mean_return = pairs.iter().map(|p| p.1).sum::<f64>() / n;
+        out.policy_mean_return = pairs.iter().map(|p| p.0).sum::<f64>() / n;
+        out.recorded_mean_steps = recorded_steps as f64 / n;
+        out.policy_mean_steps = through_steps as f64 / out.through.max(1) as f64;
+    }
+    (out.pct, out.ci95) = ratio_ci(&pairs, seed);
+    out
+}
+
+/// Wall-clock seconds since `t`.
+pub fn seconds_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64()
+}

@@ -1,0 +1,137 @@
+//! The offline stage on a synthetic recording: the exported actor runs in the runtime with the
+//! trainer's outputs (train/serve parity), a seed fixes the trained bytes, and one or two threads
+//! give the same bytes.
+
+use std::sync::OnceLock;
+
+use hil_sim::dataset::{write_recording, DatasetMeta};
+use hil_sim::reward::RewardWeights;
+use runtime::obs::Observation;
+use runtime::policy::{Action, Policy};
+use trainer::cql::CqlConfig;
+use trainer::offline::{self, OfflineData};
+use weights::Role;
+
+mod common;
+
+fn data() -> &'static (OfflineData, runtime::geometry::RouteMap) {
+    static DATA: OnceLock<(OfflineData, runtime::geometry::RouteMap)> = OnceLock::new();
+    DATA.get_or_init(|| {
+        let map = hil_sim::map::load("cross4").unwrap();
+        let routes = map.route_map().unwrap();
+        let dir = common::scratch("offline-data");
+        for (id, seed) in [(1, 21), (2, 22)] {
+            let (rec, _) = common::simulate(360.0, seed);
+            write_recording(&dir, id, &rec, &DatasetMeta::default()).unwrap();
+        }
+        let d = offline::load(
+            &dir,
+            &routes,
+            map.id,
+            map.centre,
+            &RewardWeights::default(),
+            &offline::DataConfig {
+                val_fraction: 0.5,
+                ..Default::default()
+            },
+            1,
+        )
+        .unwrap();
+        (d, routes)
+    })
+}
+
+fn small(steps: usize, threads: usize) -> CqlConfig {
+    CqlConfig {
+        batch: 64,
+        hidden: vec![64, 64],
+        steps,
+        log_every: 10,
+        bc_warmup: steps / 2,
+        threads,
+        ..CqlConfig::default()
+    }
+}
+
+#[test]
+fn recordings_split_whole_and_every_role_has_transitions() {
+    let (d, _) = data();
+    assert_eq!(d.split, "recordings");
+    assert_eq!(d.recordings.len(), 2);
+    for role in Role::ALL {
+        let (t, v) = (&d.train[role as usize], &d.val[role as usize]);
+        assert!(
+            t.len() > 200 && v.len() > 200,
+            "{role}: {} / {}",
+            t.len(),
+            v.len()
+        );
+        assert_eq!(t.obs.len(), t.len() * runtime::obs::OBS_DIM);
+        assert!(t.act.iter().all(|a| (-1.0..=1.0).contains(a)));
+        // Each scene ends with exactly one done flag.
+        assert!(t.done.iter().filter(|&&x| x == 1.0).count() > 5);
+    }
+    // Held-out scenes all come from the second recording.
+    assert!(d.val_scenes.iter().all(|(r, _)| *r == 1));
+    assert!(!d.val_scenes.is_empty());
+}
+
+/// The paper's parity requirement: the runtime's forward pass of the exported file equals the
+/// trainer's on 10,000 observations from the dataset.
+#[test]
+fn exported_actor_runs_in_the_runtime_with_the_trainers_outputs() {
+    let (d, _) = data();
+    let cfg = CqlConfig {
+        steps: 30,
+        bc_warmup: 10,
+        ..CqlConfig::default()
+    };
+    let (learner, log) = offline::train_role(Role::Straight, d, &cfg, 5, |_, _| {});
+    assert_eq!(log.last().unwrap().step, 30);
+    let file = offline::export(&learner.actor, Role::Straight, &cfg.hidden);
+    let bytes = file.to_bytes().unwrap();
+    let parsed = runtime::policy::parse_weights(&bytes).unwrap();
+    let mut policy = Policy::new(&parsed).unwrap();
+    let mut obs: Vec<Observation> = Vec::new();
+    'fill: for set in [&d.train, &d.val] {
+        for role in set.iter() {
+            for i in 0..role.len() {
+                obs.push(role.observation(i));
+                if obs.len() == 10_000 {
+                    break 'fill;
+                }
+            }
+        }
+    }
+    assert_eq!(obs.len(), 10_000, "the dataset has 10,000 observations");
+    let want = offline::actor_actions(&learner.actor, &obs);
+    let mut worst = 0.0f32;
+    for chunk in obs.chunks(8).zip(want.chunks(8)) {
+        let mut got = [Action::default(); 8];
+        policy.forward(chunk.0, &mut got[..chunk.0.len()]).unwrap();
+        for (g, w) in got.iter().zip(chunk.1) {
+            worst = worst
+                .max((g.accel - w[0]).abs())
+                .max((g.steer_rate - w[1]).abs());
+        }
+    }
+    eprintln!("max |runtime − trainer| over 10,000 observations: {worst:e}");
+    assert!(worst <= 1e-5, "max difference {worst}");
+}
+
+#[test]
+fn a_seed_fixes_the_trained_bytes_and_threads_do_not_change_them() {
+    let (d, _) = data();
+    let run = |seed: u64, threads: usize| {
+        let (l, log) = offline::train_role(Role::Left, d, &small(20, threads), seed, |_, _| {});
+        let bytes = offline::export(&l.actor, Role::Left, &[64, 64])
+            .to_bytes()
+            .unwrap();
+        let csv: Vec<String> = log.iter().map(|r| r.csv()).collect();
+        (bytes, csv)
+    };
+    let a = run(9, 1);
+    assert_eq!(a, run(9, 1), "same seed, same bytes");
+    assert_eq!(a, run(9, 2), "two threads, same bytes");
+    assert_ne!(a.0, run(10, 1).0, "another seed, other weights");
+}
