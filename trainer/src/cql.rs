@@ -67,10 +67,19 @@ pub struct CqlConfig {
     pub n_policy: usize,
     /// Standard deviation of the policy's samples, before the squash.
     pub policy_noise: f64,
-    /// Weight of behaviour cloning λ_BC (with `normalize_q`, TD3+BC's 1/α = 1/2.5).
+    /// Weight of behaviour cloning λ_BC. With `balance_bc` the cloning term is about 1 for a
+    /// policy that always gives the mean action, the Q term about 1 with `normalize_q`; 2.5
+    /// (TD3+BC's α, here on the other term) keeps cloning the stronger pull, which measured
+    /// better than 0.4 in the log-replay (the recordings hold no failure for the critic to
+    /// learn from).
     pub lambda_bc: f64,
     /// Divide the actor's Q term by its batch mean magnitude (TD3+BC).
     pub normalize_q: bool,
+    /// Weigh the cloning term's two dimensions by the inverse variance of the data's actions
+    /// ([`Cql::balance`]). Recorded accelerations vary far more than steering rates (which are
+    /// near zero on most of a path), so an unweighted squared error is almost all acceleration
+    /// and the steering — what keeps the car in its lane — is learned last.
+    pub balance_bc: bool,
     /// Steps at the start in which the actor learns by behaviour cloning alone while the
     /// critics learn (the original CQL code's `policy_eval_start`): a random critic's gradient
     /// would otherwise steer the actor away from the data before the critic means anything.
@@ -98,8 +107,9 @@ impl Default for CqlConfig {
             n_uniform: 2,
             n_policy: 2,
             policy_noise: 0.3,
-            lambda_bc: 0.4,
+            lambda_bc: 2.5,
             normalize_q: true,
+            balance_bc: true,
             bc_warmup: 500,
             grad_clip: 10.0,
             steps: 3000,
@@ -452,6 +462,9 @@ pub struct Cql {
     critic_opt: [Adam<f32>; 2],
     rng: Rng,
     steps: usize,
+    /// Weights of the two action dimensions in the cloning term (see
+    /// [`CqlConfig::balance_bc`]); `[1, 1]` until [`Cql::balance`] sets them.
+    pub bc_weights: [f32; 2],
 }
 
 const LOG_UNIFORM: f32 = -1.386_294_4; // log(1/4): the uniform density on [−1, 1]²
@@ -478,6 +491,18 @@ impl Cql {
             targets,
             rng,
             steps: 0,
+            bc_weights: [1.0, 1.0],
+        }
+    }
+
+    /// With [`CqlConfig::balance_bc`], weighs each action dimension of the cloning term by
+    /// `1 / (2 var)` of the data's (normalised) actions `var`, so each dimension counts alike
+    /// and the mean predictor scores 1; without it, leaves `[1, 1]`.
+    pub fn balance(&mut self, var: [f64; 2]) {
+        if self.cfg.balance_bc {
+            for (w, v) in self.bc_weights.iter_mut().zip(var) {
+                *w = (1.0 / (2.0 * v.max(1e-6))) as f32;
+            }
         }
     }
 
@@ -608,6 +633,7 @@ impl Cql {
             b.act.view(),
             self.cfg.normalize_q,
             lambda_bc,
+            self.bc_weights,
         );
         self.steps += 1;
         if self.steps <= self.cfg.bc_warmup {
@@ -685,7 +711,8 @@ pub struct ActorLoss<F> {
 }
 
 /// The actor's loss from both critics' `Q(o, π(o))` (`[n, 1]` each), its actions `a` and the
-/// data's `data` (module docs: `λ_Q` is `1 / mean |min Q|` held constant with `normalize_q`).
+/// data's `data` (module docs: `λ_Q` is `1 / mean |min Q|` held constant with `normalize_q`);
+/// the cloning term weighs each action dimension by `bc_weights`.
 pub fn actor_loss<F: Real>(
     q0: ArrayView2<'_, F>,
     q1: ArrayView2<'_, F>,
@@ -693,6 +720,7 @@ pub fn actor_loss<F: Real>(
     data: ArrayView2<'_, F>,
     normalize_q: bool,
     lambda_bc: F,
+    bc_weights: [F; 2],
 ) -> ActorLoss<F> {
     let n = a.nrows();
     let nf = F::from(n).unwrap_or_else(F::one);
@@ -713,9 +741,10 @@ pub fn actor_loss<F: Real>(
     }
     let mut bc = 0.0;
     let mut da = Array2::zeros(a.raw_dim());
-    for ((d, &x), &t) in da.iter_mut().zip(a.iter()).zip(data.iter()) {
-        bc += f((x - t) * (x - t));
-        *d = two * lambda_bc * (x - t) / nf;
+    for ((idx, d), (&x, &t)) in da.indexed_iter_mut().zip(a.iter().zip(data.iter())) {
+        let w = bc_weights[idx.1 % 2];
+        bc += f(w * (x - t) * (x - t));
+        *d = two * lambda_bc * w * (x - t) / nf;
     }
     let bc = bc / n as f64;
     ActorLoss {
@@ -815,7 +844,15 @@ mod tests {
                 let a = act.act(o.clone());
                 let q0 = critics[0].forward(o.view(), a.clone(), 1).q;
                 let q1 = critics[1].forward(o.view(), a.clone(), 1).q;
-                actor_loss(q0.view(), q1.view(), a.view(), data.view(), normalize, 0.7)
+                actor_loss(
+                    q0.view(),
+                    q1.view(),
+                    a.view(),
+                    data.view(),
+                    normalize,
+                    0.7,
+                    [0.6, 2.5],
+                )
             };
             let base = total(&actor);
             let lambda_q = (base.loss - 0.7 * base.bc) / -base.q_mean;
@@ -835,6 +872,7 @@ mod tests {
                 data.view(),
                 normalize,
                 0.7,
+                [0.6, 2.5],
             );
             let da = cs[0].backward(o.view(), &q0, parts.dq[0].view())
                 + cs[1].backward(o.view(), &q1, parts.dq[1].view())

@@ -110,6 +110,10 @@ pub struct DataConfig {
     pub heading_rad: f64,
     /// Distance over which a copy blends back onto the recorded path, m.
     pub blend_m: f64,
+    /// Largest displacement of a copy along the path, m (uniform in ±).
+    pub along_m: f64,
+    /// Time over which that displacement blends back, s.
+    pub blend_s: f64,
 }
 
 impl Default for DataConfig {
@@ -120,6 +124,8 @@ impl Default for DataConfig {
             lateral_m: 1.0,
             heading_rad: 0.15,
             blend_m: 20.0,
+            along_m: 3.0,
+            blend_s: 3.0,
         }
     }
 }
@@ -145,6 +151,12 @@ impl DataConfig {
         }
         if !(self.blend_m.is_finite() && self.blend_m >= 2.0 && self.blend_m <= 100.0) {
             return bad("data.blend_m", "must be in [2, 100]");
+        }
+        if !(self.along_m.is_finite() && (0.0..=10.0).contains(&self.along_m)) {
+            return bad("data.along_m", "must be in [0, 10]");
+        }
+        if !(self.blend_s.is_finite() && self.blend_s >= 0.5 && self.blend_s <= 20.0) {
+            return bad("data.blend_s", "must be in [0.5, 20]");
         }
         Ok(())
     }
@@ -363,17 +375,20 @@ pub fn load(
                 data.train_scenes += 1;
                 for _ in 0..cfg.perturbations {
                     let k0 = rng.below(scene.states.len() as u64) as usize;
-                    let d0 = rng.range(-cfg.lateral_m, cfg.lateral_m);
-                    let e0 = rng.range(-cfg.heading_rad, cfg.heading_rad);
-                    if let Some(p) = scenes::perturbed(&scene, k0, d0, e0, cfg.blend_m, DT) {
-                        let (_, r) = scenes::human_drive(
-                            &p,
-                            &frames,
-                            map,
-                            weights,
-                            rec.meta.speed_limit,
-                            DT,
-                        );
+                    let how = scenes::Perturbation {
+                        lateral_m: rng.range(-cfg.lateral_m, cfg.lateral_m),
+                        heading_rad: rng.range(-cfg.heading_rad, cfg.heading_rad),
+                        along_m: rng.range(-cfg.along_m, cfg.along_m),
+                        blend_m: cfg.blend_m,
+                        blend_s: cfg.blend_s,
+                    };
+                    let Some(p) = scenes::perturbed(&scene, k0, &how, DT) else {
+                        continue;
+                    };
+                    let (drive, r) =
+                        scenes::human_drive(&p, &frames, map, weights, rec.meta.speed_limit, DT);
+                    // A copy pushed into another road user, or off the road, is no lesson.
+                    if drive.outcome == ReplayOutcome::Through {
                         push_scene(&mut data.train[role], &p, &frames, map, &r);
                         data.perturbed_scenes += 1;
                     }
@@ -456,6 +471,18 @@ fn validate(actor: &Actor<f32>, val: &RoleData, train: &RoleData) -> (f64, f64) 
     (mse / n, mae / n)
 }
 
+/// Variance of each normalised action dimension over `data`.
+pub fn action_variance(data: &RoleData) -> [f64; 2] {
+    let n = data.len().max(1) as f64;
+    let mut out = [0.0; 2];
+    for (j, v) in out.iter_mut().enumerate() {
+        let xs = data.act.iter().skip(j).step_by(2).map(|&x| f64::from(x));
+        let mean = xs.clone().sum::<f64>() / n;
+        *v = xs.map(|x| (x - mean) * (x - mean)).sum::<f64>() / n;
+    }
+    out
+}
+
 /// A seed for one role from the run's seed.
 pub fn role_seed(seed: u64, role: Role) -> u64 {
     runtime::rng::Rng::new(seed ^ (0x0ff1_1e00 + role as u64)).next_u64()
@@ -473,6 +500,7 @@ pub fn train_role(
     let train = &data.train[role as usize];
     let val = &data.val[role as usize];
     let mut learner = Cql::new(cfg.clone(), OBS_DIM, role_seed(seed, role));
+    learner.balance(action_variance(train));
     let mut log = Vec::new();
     let mut rows = vec![0usize; cfg.batch];
     for step in 1..=cfg.steps {

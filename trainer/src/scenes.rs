@@ -570,69 +570,137 @@ pub fn replay(
     )
 }
 
-/// A copy of `scene` from step `k0` on, displaced sideways by `d0` m (left positive) and
-/// turned by `e0` rad from the recorded heading there, that blends back onto the recorded path
-/// over the next `blend_m` m driven — the "synthesized perturbations" of ChauffeurNet (Bansal
-/// et al. 2018), which show a cloned policy how to recover from the drift that recordings of
-/// good drivers never contain.
+/// How a perturbed copy of a scene differs from the recording where it starts ([`perturbed`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Perturbation {
+    /// Sideways displacement, m, left positive.
+    pub lateral_m: f64,
+    /// Heading error, rad.
+    pub heading_rad: f64,
+    /// Displacement along the path, m: ahead of the recorded position (positive) or behind.
+    pub along_m: f64,
+    /// Distance driven over which the sideways part blends back, m.
+    pub blend_m: f64,
+    /// Time over which the along-path part blends back, s.
+    pub blend_s: f64,
+}
+
+fn quintic(u: f64) -> (f64, f64) {
+    // 1 → 0 on [0, 1] with zero first and second derivatives at both ends, and its derivative.
+    let (u2, u3, u4, u5) = (u * u, u * u * u, u * u * u * u, u * u * u * u * u);
+    (
+        1.0 - 10.0 * u3 + 15.0 * u4 - 6.0 * u5,
+        -30.0 * u2 + 60.0 * u3 - 30.0 * u4,
+    )
+}
+
+/// A copy of `scene` from step `k0` on that starts off the recording — displaced sideways,
+/// turned, and ahead of or behind the recorded position along the path — and blends back onto
+/// it: the "synthesized perturbations" of ChauffeurNet (Bansal et al. 2018), which show a
+/// cloned policy how to recover from the drift (sideways) and the early or late arrival (along
+/// the path: nearer to or farther from the car ahead and the conflict zone than the driver was)
+/// that recordings of good drivers never contain.
 ///
-/// The offset `d(s)` along the distance driven `s` is a quintic Hermite curve from `d0` with
-/// slope `tan e0` and no curvature to 0 with no slope and no curvature at `s = blend_m`; the
-/// position is the recorded one plus `d(s)` along the recorded heading's left normal, the
-/// heading the recorded one plus `atan d'(s)`, the speed the recorded one. Zero curvature at
-/// both ends keeps the steering angle continuous where the copy leaves and rejoins the
-/// recording: the copy starts with the recorded steering angle, so the correction shows in the
-/// steering *rate*, the action the policy controls. Steering angles and actions are estimated
-/// from the new states exactly as for a recorded track. `None` if less than `blend_m` m of the
-/// scene is left after `k0`.
-pub fn perturbed(
-    scene: &Scene,
-    k0: usize,
-    d0: f64,
-    e0: f64,
-    blend_m: f64,
-    dt: f64,
-) -> Option<Scene> {
-    let rec = scene.states.get(k0..)?;
+/// - Along the path: the copy's arc length is the recorded one plus `along_m · h(t / blend_s)`,
+///   `h` the quintic from 1 to 0 with zero slope and curvature at both ends, kept
+///   non-decreasing (a car does not back up) and on the recorded stretch of path; its position
+///   and heading are the recording's at that arc length, its speed the arc length's rate.
+/// - Sideways: the offset `d(s)` over the distance the copy drives is the quintic Hermite curve
+///   from `lateral_m` with slope `tan heading_rad` and no curvature to 0 with no slope and no
+///   curvature at `blend_m`, along the left normal; the heading turns by `atan d'(s)`. Zero
+///   curvature at both ends keeps the steering angle continuous where the copy leaves and
+///   rejoins the recording, so the correction shows in the steering *rate*, the action the
+///   policy controls.
+///
+/// Steering angles and actions are then estimated from the copy's states exactly as for a
+/// recorded track. `None` if less than `blend_m` m of the scene is left after `k0`.
+pub fn perturbed(scene: &Scene, k0: usize, p: &Perturbation, dt: f64) -> Option<Scene> {
+    let all = &scene.states;
+    if k0 + 3 > all.len() {
+        return None;
+    }
+    let mut dist = Vec::with_capacity(all.len());
     let mut s = 0.0;
-    let mut dist = Vec::with_capacity(rec.len());
-    for (i, st) in rec.iter().enumerate() {
+    for (i, st) in all.iter().enumerate() {
         if i > 0 {
-            s += (st.pos[0] - rec[i - 1].pos[0]).hypot(st.pos[1] - rec[i - 1].pos[1]);
+            s += (st.pos[0] - all[i - 1].pos[0]).hypot(st.pos[1] - all[i - 1].pos[1]);
         }
         dist.push(s);
     }
-    if s < blend_m || rec.len() < 3 {
+    let total = s;
+    if total - dist[k0] < p.blend_m {
         return None;
     }
-    let m0 = e0.tan() * blend_m;
+    // The recording at arc length `s`: position and heading.
+    let at = |s: f64, hint: &mut usize| {
+        while *hint + 1 < dist.len() && dist[*hint + 1] < s {
+            *hint += 1;
+        }
+        let i = *hint;
+        let j = (i + 1).min(dist.len() - 1);
+        let span = dist[j] - dist[i];
+        let u = if span > 1e-9 {
+            ((s - dist[i]) / span).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let (a, b) = (&all[i], &all[j]);
+        let pos = [
+            a.pos[0] + (b.pos[0] - a.pos[0]) * u,
+            a.pos[1] + (b.pos[1] - a.pos[1]) * u,
+        ];
+        (
+            pos,
+            a.heading + hil_sim::geom::wrap(b.heading - a.heading) * u,
+        )
+    };
+    let n = all.len() - k0;
+    let h_steps = (p.blend_s / dt).max(1.0);
+    let mut arc = Vec::with_capacity(n);
+    for k in 0..n {
+        let shift = if (k as f64) < h_steps {
+            p.along_m * quintic(k as f64 / h_steps).0
+        } else {
+            0.0
+        };
+        let mut x = (dist[k0 + k] + shift).clamp(0.0, total);
+        if let Some(&prev) = arc.last() {
+            x = f64::max(x, prev);
+        }
+        arc.push(x);
+    }
+    let m0 = p.heading_rad.tan() * p.blend_m;
     let offset = |s: f64| {
-        if s >= blend_m {
+        if s >= p.blend_m {
             return (0.0, 0.0);
         }
-        let u = s / blend_m;
+        let u = s / p.blend_m;
+        let (h0, dh0) = quintic(u);
         let (u2, u3, u4, u5) = (u * u, u * u * u, u * u * u * u, u * u * u * u * u);
-        let d = d0 * (1.0 - 10.0 * u3 + 15.0 * u4 - 6.0 * u5)
-            + m0 * (u - 6.0 * u3 + 8.0 * u4 - 3.0 * u5);
-        let slope = (d0 * (-30.0 * u2 + 60.0 * u3 - 30.0 * u4)
-            + m0 * (1.0 - 18.0 * u2 + 32.0 * u3 - 15.0 * u4))
-            / blend_m;
+        let d = p.lateral_m * h0 + m0 * (u - 6.0 * u3 + 8.0 * u4 - 3.0 * u5);
+        let slope =
+            (p.lateral_m * dh0 + m0 * (1.0 - 18.0 * u2 + 32.0 * u3 - 15.0 * u4)) / p.blend_m;
         (d, slope)
     };
-    let track: Vec<TrackState> = rec
-        .iter()
-        .zip(&dist)
-        .map(|(st, &s)| {
-            let (d, slope) = offset(s);
-            let (sin, cos) = st.heading.sin_cos();
-            let heading = st.heading + slope.atan();
+    let mut hint = 0;
+    let track: Vec<TrackState> = (0..n)
+        .map(|k| {
+            let (pos, h) = at(arc[k], &mut hint);
+            let (d, slope) = offset(arc[k] - arc[0]);
+            let (sin, cos) = h.sin_cos();
+            let heading = h + slope.atan();
+            let speed = if k + 1 < n {
+                (arc[k + 1] - arc[k]) / dt
+            } else {
+                all[all.len() - 1].speed
+            };
             TrackState {
                 frame: 0,
-                x: st.pos[0] - sin * d,
-                y: st.pos[1] + cos * d,
+                x: pos[0] - sin * d,
+                y: pos[1] + cos * d,
                 heading,
-                vx: st.speed * heading.cos(),
-                vy: st.speed * heading.sin(),
+                vx: speed * heading.cos(),
+                vy: speed * heading.sin(),
                 ax: 0.0,
                 ay: 0.0,
             }
@@ -646,11 +714,11 @@ pub fn perturbed(
         .map(|(i, t)| EgoState {
             pos: [t.x, t.y],
             heading: t.heading,
-            speed: rec[i].speed,
+            speed: t.vx.hypot(t.vy),
             accel: if i > 0 {
                 actions[i - 1][0]
             } else {
-                rec[0].accel
+                all[k0].accel
             },
             steer: steer[i],
         })

@@ -85,7 +85,14 @@ fn perturbed_copies_start_off_the_path_and_rejoin_it() {
         let path =
             runtime::geometry::JunctionGeometry::route(&routes, s.route.0, s.route.1).unwrap();
         let lateral = |p: [f64; 2]| f64::from(path.project([p[0] as f32, p[1] as f32]).lateral);
-        let Some(p) = scenes::perturbed(s, 5, 0.8, -0.1, 20.0, 0.1) else {
+        let how = scenes::Perturbation {
+            lateral_m: 0.8,
+            heading_rad: -0.1,
+            along_m: 0.0,
+            blend_m: 20.0,
+            blend_s: 3.0,
+        };
+        let Some(p) = scenes::perturbed(s, 5, &how, 0.1) else {
             continue;
         };
         checked += 1;
