@@ -44,7 +44,7 @@ use crate::cql::{Actor, Batch, Cql, CqlConfig, Losses};
 use crate::frames;
 use crate::ind;
 use crate::scenes::{self, ReplayOutcome, Scene, Skipped};
-use crate::transitions::{observe, ActionLimits};
+use crate::transitions::ActionLimits;
 
 /// The step of the offline data, s (the RSU's 10 Hz).
 pub const DT: f64 = 0.1;
@@ -270,25 +270,7 @@ fn push_scene(
     rewards: &[f64],
 ) {
     let limits = ActionLimits::default();
-    let size = (scene.length, scene.width);
-    let at = |k: usize| {
-        let state = scene.states.get(k)?;
-        let f = scenes::with_ego(
-            frames.get(scene.first + k)?,
-            scene.track_id,
-            state,
-            size,
-            &[],
-        );
-        observe(
-            &f,
-            scene.track_id,
-            scene.route,
-            scene.role,
-            state.steer,
-            map,
-        )
-    };
+    let at = |k: usize| scene.observe(frames.get(scene.first + k)?, scene.states.get(k)?, &[], map);
     for (k, &r) in rewards.iter().enumerate() {
         let Some(o) = at(k) else { continue };
         let last = k + 1 == rewards.len();

@@ -110,6 +110,25 @@ impl Scene {
     pub fn steps(&self) -> usize {
         self.actions.len()
     }
+
+    /// The ego's observation at `state` in `frame` (its recorded box replaced by `state`'s,
+    /// the objects in `ignore` left out), as the RSU builds it; `None` if the builder refuses.
+    pub fn observe(
+        &self,
+        frame: &BevFrame,
+        state: &EgoState,
+        ignore: &[u32],
+        map: &impl JunctionGeometry,
+    ) -> Option<Observation> {
+        let f = with_ego(
+            frame,
+            self.track_id,
+            state,
+            (self.length, self.width),
+            ignore,
+        );
+        observe(&f, self.track_id, self.route, self.role, state.steer, map)
+    }
 }
 
 /// Why vehicle tracks of a recording did not become scenes.
@@ -459,16 +478,9 @@ fn rollout(
         else {
             break; // the recording ran out: a timeout
         };
-        let f = with_ego(now, scene.track_id, &state, size, &ignore);
-        let o = observe(
-            &f,
-            scene.track_id,
-            scene.route,
-            scene.role,
-            state.steer,
-            map,
-        )
-        .unwrap_or(Observation::ZERO);
+        let o = scene
+            .observe(now, &state, &ignore, map)
+            .unwrap_or(Observation::ZERO);
         let new = driver.next(k, &state, &o);
         let (mut info, contact) = step_info(
             now,
