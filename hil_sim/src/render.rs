@@ -643,8 +643,9 @@ fn num(v: f64) -> String {
     }
 }
 
-/// Text content escaped for XML.
-fn escape(s: &str) -> String {
+/// Text content escaped for XML (and SVG): `&`, `<`, `>`, `"` and `'` as entities, and the
+/// control characters XML 1.0 forbids dropped (tab, line feed and carriage return are kept).
+pub fn escape(s: &str) -> String {
     let mut out = String::with_capacity(s.len());
     for c in s.chars() {
         match c {
@@ -653,6 +654,8 @@ fn escape(s: &str) -> String {
             '>' => out.push_str("&gt;"),
             '"' => out.push_str("&quot;"),
             '\'' => out.push_str("&apos;"),
+            '\t' | '\n' | '\r' => out.push(c),
+            c if c < ' ' => {}
             c => out.push(c),
         }
     }
@@ -668,6 +671,11 @@ mod tests {
         assert_eq!(num(-0.001), "0.00");
         assert_eq!(num(1.005e3), "1005.00");
         assert_eq!(escape("a<b & \"c\""), "a&lt;b &amp; &quot;c&quot;");
+        assert_eq!(
+            escape("it's\u{1}\tok"),
+            "it&apos;s\tok",
+            "control characters dropped"
+        );
     }
 
     #[test]

@@ -241,25 +241,8 @@ fn line(out: &mut String, x1: f64, y1: f64, x2: f64, y2: f64, stroke: &str, widt
 fn text(out: &mut String, x: f64, y: f64, anchor: &str, size: u32, s: &str) {
     out.push_str(&format!(
         "<text x=\"{x:.1}\" y=\"{y:.1}\" text-anchor=\"{anchor}\" font-size=\"{size}\">{}</text>\n",
-        escape(s)
+        hil_sim::render::escape(s)
     ));
-}
-
-/// Escapes `&`, `<`, `>` and `"`, and drops the control characters XML forbids.
-fn escape(s: &str) -> String {
-    let mut out = String::with_capacity(s.len());
-    for c in s.chars() {
-        match c {
-            '&' => out.push_str("&amp;"),
-            '<' => out.push_str("&lt;"),
-            '>' => out.push_str("&gt;"),
-            '"' => out.push_str("&quot;"),
-            '\t' | '\n' | '\r' => out.push(c),
-            c if c < ' ' => {}
-            c => out.push(c),
-        }
-    }
-    out
 }
 
 #[cfg(test)]
