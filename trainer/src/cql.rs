@@ -216,21 +216,7 @@ impl Mlp {
 
     /// The output for a batch, and the cache for [`Mlp::backward`].
     pub fn forward<F: Real>(&self, p: &Params<F>, x: Array2<F>) -> (Array2<F>, MlpCache<F>) {
-        let mut cache = MlpCache {
-            inputs: Vec::with_capacity(self.layers.len()),
-            pre: Vec::with_capacity(self.layers.len()),
-        };
-        let mut h = x;
-        for (i, l) in self.layers.iter().enumerate() {
-            let z = l.forward(p, h.view());
-            cache.inputs.push(h);
-            if i + 1 == self.layers.len() {
-                return (z, cache);
-            }
-            h = relu(&z);
-            cache.pre.push(z);
-        }
-        (h, cache)
+        forward_layers(&self.layers, p, x)
     }
 
     /// Adds the parameter gradients and returns the input gradient.
@@ -240,15 +226,48 @@ impl Mlp {
         cache: &MlpCache<F>,
         dy: ArrayView2<'_, F>,
     ) -> Array2<F> {
-        let mut d = dy.to_owned();
-        for i in (0..self.layers.len()).rev() {
-            if i + 1 < self.layers.len() {
-                d = relu_backward(&cache.pre[i], d.view());
-            }
-            d = self.layers[i].backward(p, cache.inputs[i].view(), d.view());
-        }
-        d
+        backward_layers(&self.layers, p, cache, dy)
     }
+}
+
+/// [`Mlp::forward`] over a run of layers (a critic runs its layers after the split first one).
+fn forward_layers<F: Real>(
+    layers: &[Linear],
+    p: &Params<F>,
+    x: Array2<F>,
+) -> (Array2<F>, MlpCache<F>) {
+    let mut cache = MlpCache {
+        inputs: Vec::with_capacity(layers.len()),
+        pre: Vec::with_capacity(layers.len()),
+    };
+    let mut h = x;
+    for (i, l) in layers.iter().enumerate() {
+        let z = l.forward(p, h.view());
+        cache.inputs.push(h);
+        if i + 1 == layers.len() {
+            return (z, cache);
+        }
+        h = relu(&z);
+        cache.pre.push(z);
+    }
+    (h, cache)
+}
+
+/// [`Mlp::backward`] over a run of layers.
+fn backward_layers<F: Real>(
+    layers: &[Linear],
+    p: &mut Params<F>,
+    cache: &MlpCache<F>,
+    dy: ArrayView2<'_, F>,
+) -> Array2<F> {
+    let mut d = dy.to_owned();
+    for i in (0..layers.len()).rev() {
+        if i + 1 < layers.len() {
+            d = relu_backward(&cache.pre[i], d.view());
+        }
+        d = layers[i].backward(p, cache.inputs[i].view(), d.view());
+    }
+    d
 }
 
 /// The deterministic actor: an MLP trunk and head with the deployed policy's layout (no
@@ -353,13 +372,11 @@ impl<F: Real> Critic<F> {
             block += &ho;
         }
         let h1 = relu(&pre1);
-        let rest = Mlp {
-            layers: self.net.layers[1..].to_vec(),
-        };
-        let (q, cache) = if rest.layers.is_empty() {
+        let rest = &self.net.layers[1..];
+        let (q, cache) = if rest.is_empty() {
             (h1, None)
         } else {
-            let (q, c) = rest.forward(&self.params, h1);
+            let (q, c) = forward_layers(rest, &self.params, h1);
             (q, Some(c))
         };
         CriticPass {
@@ -380,11 +397,8 @@ impl<F: Real> Critic<F> {
         dq: ArrayView2<'_, F>,
     ) -> Array2<F> {
         let n = o.nrows();
-        let rest = Mlp {
-            layers: self.net.layers[1..].to_vec(),
-        };
         let dh1 = match &pass.rest {
-            Some(c) => rest.backward(&mut self.params, c, dq),
+            Some(c) => backward_layers(&self.net.layers[1..], &mut self.params, c, dq),
             None => dq.to_owned(),
         };
         let dz1 = relu_backward(&pass.pre1, dh1.view());
@@ -457,7 +471,7 @@ pub struct Cql {
     pub actor: Actor<f32>,
     /// The critics.
     pub critics: [Critic<f32>; 2],
-    targets: [Params<f32>; 2],
+    targets: [Critic<f32>; 2],
     actor_opt: Adam<f32>,
     critic_opt: [Adam<f32>; 2],
     rng: Rng,
@@ -478,7 +492,7 @@ impl Cql {
             Critic::new(obs_dim, &cfg.hidden, &mut rng),
             Critic::new(obs_dim, &cfg.hidden, &mut rng),
         ];
-        let targets = [critics[0].params.clone(), critics[1].params.clone()];
+        let targets = critics.clone();
         Cql {
             actor_opt: Adam::new(cfg.actor_lr as f32),
             critic_opt: [
@@ -514,13 +528,8 @@ impl Cql {
     fn target_q(&self, b: &Batch) -> Array1<f32> {
         let a_next = self.actor.act(b.next.clone());
         let mut q_min: Option<Array2<f32>> = None;
-        for (c, t) in self.critics.iter().zip(&self.targets) {
-            let view = Critic {
-                params: t.clone(),
-                net: c.net.clone(),
-                obs_dim: c.obs_dim,
-            };
-            let q = view.forward(b.next.view(), a_next.clone(), 1).q;
+        for t in &self.targets {
+            let q = t.forward(b.next.view(), a_next.clone(), 1).q;
             q_min = Some(match q_min {
                 None => q,
                 Some(m) => ndarray::Zip::from(&m)
@@ -614,7 +623,7 @@ impl Cql {
         self.update_actor(b, &mut losses);
         let tau = self.cfg.tau as f32;
         for (t, c) in self.targets.iter_mut().zip(&self.critics) {
-            for (x, &y) in t.data.iter_mut().zip(&c.params.data) {
+            for (x, &y) in t.params.data.iter_mut().zip(&c.params.data) {
                 *x = (1.0 - tau) * *x + tau * y;
             }
         }
