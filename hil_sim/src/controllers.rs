@@ -107,7 +107,7 @@ pub trait Controller {
 }
 
 /// Makes a controller from its `--controller` name.
-pub fn by_name(name: &str) -> Option<Box<dyn Controller>> {
+pub fn by_name(name: &str) -> Option<Box<dyn Controller + Send>> {
     match name {
         "rule" => Some(Box::new(Rule::new(Sensing::Onboard))),
         "rule-bev" => Some(Box::new(Rule::new(Sensing::Bev))),

@@ -20,9 +20,15 @@
 //! **Occluded collision**: a collision between a CAV and a road user that the CAV's own sensors
 //! had not yet seen when the CAV's front entered the junction area (its last chance to stay
 //! out), or never saw.
+//!
+//! **Batches.** [`run_seeds`] runs episode `i` of a batch on seed `seed + i` with one
+//! controller; [`run_many`] spreads a batch over threads, each with its own controller, and gives
+//! the same results in the same order; [`summary`] is the JSON object the CLIs print.
 
 use std::collections::HashMap;
-use std::sync::Arc;
+use std::io::IsTerminal;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 
 use runtime::wire::{BevFrame, CavReport};
 
@@ -32,6 +38,7 @@ use crate::map::Map;
 use crate::record::{AgentKind, Recording};
 use crate::scenario;
 use crate::sensors::{self, Bev, Perceived};
+use crate::stats;
 use crate::v2i::{CavReceiver, Channel};
 use crate::world::{MovementInfo, World};
 
@@ -516,5 +523,265 @@ fn hidden_conflict(world: &World, n: usize, view: &[Perceived]) -> bool {
             && map.movements[v.movement].s_entry - v.s < 80.0
             && v.s < map.movements[v.movement].s_exit
             && !view.iter().any(|o| o.id == v.id)
+    })
+}
+
+/// Progress of a batch of episodes on stderr: nothing for the first 2 s, then at most one line a
+/// second (redrawn in place on a terminal). Shared by the threads of [`run_many`].
+struct Progress {
+    enabled: bool,
+    tty: bool,
+    total: u64,
+    start: std::time::Instant,
+    done: AtomicU64,
+    last_print: Mutex<std::time::Instant>,
+}
+
+impl Progress {
+    fn new(total: u64, enabled: bool) -> Progress {
+        let start = std::time::Instant::now();
+        Progress {
+            enabled,
+            tty: std::io::stderr().is_terminal(),
+            total,
+            start,
+            done: AtomicU64::new(0),
+            last_print: Mutex::new(start),
+        }
+    }
+
+    /// One more episode is done.
+    fn episode_done(&self) {
+        let done = self.done.fetch_add(1, Ordering::Relaxed) + 1;
+        if !self.enabled {
+            return;
+        }
+        let now = std::time::Instant::now();
+        let elapsed = now.duration_since(self.start).as_secs_f64();
+        if elapsed <= 2.0 {
+            return;
+        }
+        // Another thread printing right now: skip this one.
+        let Ok(mut last) = self.last_print.try_lock() else {
+            return;
+        };
+        if now.duration_since(*last).as_secs_f64() <= 1.0 {
+            return;
+        }
+        *last = now;
+        let width = 30;
+        let filled = (done * width / self.total.max(1)).min(width) as usize;
+        let bar = format!(
+            "[{}{}] {done}/{} episodes, {elapsed:.0} s",
+            "=".repeat(filled),
+            " ".repeat(width as usize - filled),
+            self.total,
+        );
+        if self.tty {
+            eprint!("\r{bar}");
+        } else {
+            eprintln!("{bar}");
+        }
+    }
+
+    /// The batch is over: ends a redrawn line.
+    fn finish(&self) {
+        if self.enabled && self.tty && self.start.elapsed().as_secs_f64() > 2.0 {
+            eprintln!();
+        }
+    }
+}
+
+/// Runs episodes `seed .. seed + episodes` (episode `i` on seed `seed + i`) one after another
+/// with one controller, in episode order; with `progress`, a progress bar on stderr (after 2 s).
+pub fn run_seeds(
+    setup: &Setup,
+    controller: &mut dyn Controller,
+    cavs: usize,
+    episodes: u64,
+    seed: u64,
+    progress: bool,
+) -> Vec<EpisodeResult> {
+    let p = Progress::new(episodes, progress);
+    let results = run_share(setup, controller, cavs, seed, 0..episodes, &p);
+    p.finish();
+    results
+}
+
+/// Episodes `indices` of the batch from `seed` (episode `i` on seed `seed + i`), in that order.
+fn run_share(
+    setup: &Setup,
+    controller: &mut dyn Controller,
+    cavs: usize,
+    seed: u64,
+    indices: impl Iterator<Item = u64>,
+    progress: &Progress,
+) -> Vec<EpisodeResult> {
+    let mut results = Vec::with_capacity(indices.size_hint().0);
+    for i in indices {
+        let (r, _) = run(setup, controller, cavs, seed.wrapping_add(i), false);
+        results.push(r);
+        progress.episode_done();
+    }
+    results
+}
+
+/// [`run_seeds`] on `threads` threads, each with its own controller from `make_controller`
+/// (called `threads` times on this thread first, so a controller that cannot be made fails the
+/// batch before any episode runs). Thread `k` runs episodes `k, k + threads, …`; the results
+/// come back in episode order, so they are the same for any `threads` as long as a
+/// controller's [`Controller::reset`] forgets everything (every controller here does).
+pub fn run_many(
+    setup: &Setup,
+    make_controller: impl Fn() -> anyhow::Result<Box<dyn Controller + Send>>,
+    cavs: usize,
+    episodes: u64,
+    seed: u64,
+    threads: usize,
+    progress: bool,
+) -> anyhow::Result<Vec<EpisodeResult>> {
+    if threads == 0 {
+        anyhow::bail!("threads must be at least 1");
+    }
+    // More threads than episodes would idle.
+    let threads = (threads as u64).min(episodes.max(1));
+    let mut controllers = (0..threads)
+        .map(|_| make_controller())
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let p = Progress::new(episodes, progress);
+    let shares: Vec<Vec<EpisodeResult>> = if threads == 1 {
+        vec![run_share(
+            setup,
+            controllers[0].as_mut(),
+            cavs,
+            seed,
+            0..episodes,
+            &p,
+        )]
+    } else {
+        std::thread::scope(|s| {
+            let handles: Vec<_> = controllers
+                .iter_mut()
+                .zip(0..)
+                .map(|(ctl, k)| {
+                    let p = &p;
+                    s.spawn(move || {
+                        let indices = (k..episodes).step_by(threads as usize);
+                        run_share(setup, ctl.as_mut(), cavs, seed, indices, p)
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .collect()
+        })
+    };
+    p.finish();
+    // Episode i is the (i / threads)-th result of thread i % threads.
+    let mut iters: Vec<_> = shares.into_iter().map(Vec::into_iter).collect();
+    let mut results = Vec::with_capacity(episodes as usize);
+    for i in 0..episodes {
+        let k = (i % threads) as usize;
+        results.extend(iters[k].next());
+    }
+    debug_assert_eq!(results.len() as u64, episodes);
+    Ok(results)
+}
+
+/// The summary of a batch of episodes every command prints (`hil-sim episodes`, `sil`,
+/// `rsu-train eval`; keys documented in the README). `wall` is the batch's wall-clock time, s;
+/// `wall_s` and `vehicle_steps_per_s` are the only keys that depend on it.
+///
+/// `min_ttc_p5` is the 5th percentile (nearest rank) over episodes of each episode's smallest
+/// TTC, finite values only (`null` if none); `failure_kinds` counts the failed episodes by
+/// outcome, and their collisions by pair type ([`CollisionInfo::pair`]).
+pub fn summary(
+    setup: &Setup,
+    controller: &str,
+    cavs: usize,
+    seed: u64,
+    results: &[EpisodeResult],
+    wall: f64,
+) -> serde_json::Value {
+    let n = results.len() as u64;
+    let count = |o: Outcome| results.iter().filter(|r| r.outcome == o).count() as u64;
+    let (collisions, timeouts, off_road) = (
+        count(Outcome::Collision),
+        count(Outcome::Timeout),
+        count(Outcome::OffRoad),
+    );
+    let failures = collisions + timeouts + off_road;
+    let travel: Vec<f64> = results
+        .iter()
+        .flat_map(|r| r.travel_times.iter().copied())
+        .collect();
+    let (tt_mean, tt_half) = stats::mean_ci95(&travel);
+    let vsteps: u64 = results.iter().map(|r| r.vehicle_steps).sum();
+    let mut pairs = std::collections::BTreeMap::<String, u64>::new();
+    for c in results.iter().filter_map(|r| r.collision) {
+        *pairs.entry(c.pair()).or_default() += 1;
+    }
+    let occluded = results
+        .iter()
+        .filter(|r| r.collision.is_some_and(|c| c.cav_involved && c.occluded))
+        .count();
+    let cav_collisions = results
+        .iter()
+        .filter(|r| r.collision.is_some_and(|c| c.cav_involved))
+        .count();
+    let timed = results.iter().filter(|r| r.timed_conflict).count();
+    let hidden = results
+        .iter()
+        .filter(|r| r.hidden_conflict_at_decision)
+        .count();
+    let ttc: Vec<f64> = results
+        .iter()
+        .map(|r| r.min_ttc)
+        .filter(|t| t.is_finite())
+        .collect();
+    let rms: Vec<f64> = results.iter().map(|r| r.rms_jerk).collect();
+    let ci = stats::wilson95(failures, n);
+    let fin = |x: f64| {
+        if x.is_finite() {
+            serde_json::json!(x)
+        } else {
+            serde_json::Value::Null
+        }
+    };
+    let failure_kinds = serde_json::json!({
+        "collision": collisions,
+        "collision_by_pair": pairs,
+        "off_road": off_road,
+        "timeout": timeouts,
+    });
+    serde_json::json!({
+        "map": setup.map.name,
+        "controller": controller,
+        "cavs": cavs,
+        "seed": seed,
+        "episodes": n,
+        "failures": failures,
+        "collisions": collisions,
+        "timeouts": timeouts,
+        "off_road": off_road,
+        "failure_rate": failures as f64 / n as f64,
+        "failure_rate_ci95": ci,
+        "failure_kinds": failure_kinds,
+        "cav_collisions": cav_collisions,
+        "cav_collisions_with_occluded": occluded,
+        "collisions_by_pair": pairs,
+        "mean_travel_time_s": fin(tt_mean),
+        "mean_travel_time_ci95_half_s": fin(tt_half),
+        "median_min_ttc_s": fin(stats::median(&ttc)),
+        "min_ttc_p5": fin(stats::percentile(&ttc, 5.0)),
+        "mean_rms_jerk_mps3": fin(stats::mean_ci95(&rms).0),
+        "timed_conflict_episodes": timed,
+        "hidden_conflict_at_decision_episodes": hidden,
+        "watchdog_steps": results.iter().map(|r| r.watchdog_steps).sum::<u64>(),
+        "v2i_lost": results.iter().map(|r| r.v2i_lost).sum::<u64>(),
+        "vehicle_steps": vsteps,
+        "wall_s": wall,
+        "vehicle_steps_per_s": vsteps as f64 / wall.max(1e-9),
     })
 }

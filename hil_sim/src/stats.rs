@@ -39,9 +39,47 @@ pub fn mean_ci95(xs: &[f64]) -> (f64, f64) {
     (m, 1.959_963_984_540_054 * (var / n).sqrt())
 }
 
+/// The upper median: the middle value of the sorted values (of two middle values, the larger);
+/// NaN for none.
+pub fn median(xs: &[f64]) -> f64 {
+    if xs.is_empty() {
+        return f64::NAN;
+    }
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// The `p`-th percentile (0 < `p` ≤ 100) by nearest rank: the smallest value with at least
+/// `p` % of the values at or below it; NaN for none.
+pub fn percentile(xs: &[f64], p: f64) -> f64 {
+    debug_assert!(p > 0.0 && p <= 100.0, "percentile {p} out of (0, 100]");
+    if xs.is_empty() {
+        return f64::NAN;
+    }
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    let rank = (p / 100.0 * v.len() as f64).ceil() as usize;
+    v[rank.clamp(1, v.len()) - 1]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn percentiles_are_nearest_rank_and_the_median_is_the_upper_one() {
+        let xs: Vec<f64> = (1..=20).rev().map(f64::from).collect();
+        assert_eq!(percentile(&xs, 5.0), 1.0);
+        assert_eq!(percentile(&xs, 6.0), 2.0);
+        assert_eq!(percentile(&xs, 50.0), 10.0);
+        assert_eq!(percentile(&xs, 100.0), 20.0);
+        assert_eq!(percentile(&[3.0], 5.0), 3.0);
+        assert!(percentile(&[], 5.0).is_nan());
+        assert_eq!(median(&xs), 11.0);
+        assert_eq!(median(&[2.0, 1.0, 3.0]), 2.0);
+        assert!(median(&[]).is_nan());
+    }
 
     #[test]
     fn wilson_matches_known_values() {

@@ -43,6 +43,8 @@ fn episodes_prints_the_promised_keys_and_is_deterministic() {
         "failure_rate",
         "failure_rate_ci95",
         "mean_travel_time_s",
+        "min_ttc_p5",
+        "failure_kinds",
         "vehicle_steps_per_s",
     ] {
         assert!(a.get(key).is_some(), "missing {key}: {a}");
@@ -57,18 +59,25 @@ fn episodes_prints_the_promised_keys_and_is_deterministic() {
         o.remove("vehicle_steps_per_s");
         v
     };
-    assert_eq!(strip(a), strip(b), "same seed, same summary (timing aside)");
+    let c = json(&hil_sim(&[&args[..], &["--threads", "3"]].concat()));
+    let a = strip(a);
+    assert_eq!(a, strip(b), "same seed, same summary (timing aside)");
+    assert_eq!(a, strip(c), "1 or 3 threads, same summary (timing aside)");
 }
 
 #[test]
 fn bad_arguments_give_one_clear_error() {
-    let cases: [(&[&str], &str); 5] = [
+    let cases: [(&[&str], &str); 6] = [
         (&["episodes", "--map", "cross5"], "unknown map 'cross5'"),
         (
             &["episodes", "--controller", "fast"],
             "unknown controller 'fast'",
         ),
         (&["episodes", "--cavs", "9"], "--cavs 9 out of range"),
+        (
+            &["episodes", "--threads", "0"],
+            "--threads must be at least 1",
+        ),
         (
             &["episodes", "--map", "/no/such.net.xml:1"],
             "/no/such.net.xml",

@@ -1,14 +1,14 @@
 //! `hil-sim`: run, draw and record episodes of the intersection plant.
 
-use std::io::{IsTerminal, Write};
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::{Args, Parser, Subcommand};
 use hil_sim::config::SimConfig;
-use hil_sim::episode::{self, Outcome, Setup};
-use hil_sim::{controllers, map, stats};
+use hil_sim::episode::{self, Setup};
+use hil_sim::{controllers, map};
 
 #[derive(Parser)]
 #[command(
@@ -181,6 +181,10 @@ struct EpisodesArgs {
     /// Seed of the first episode; episode i uses seed + i.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Threads to run the episodes on, each with its own controller (the summary is the same
+    /// for any number, timing aside).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -202,22 +206,29 @@ fn episodes(a: &EpisodesArgs) -> anyhow::Result<()> {
     if a.episodes == 0 {
         anyhow::bail!("--episodes must be at least 1");
     }
+    if a.threads == 0 {
+        anyhow::bail!("--threads must be at least 1");
+    }
     let setup = setup(&a.common)?;
-    let mut ctl: Box<dyn controllers::Controller> = if a.controller == "policy" {
-        let dir = a.weights.as_ref().ok_or_else(|| {
-            anyhow::anyhow!("--controller policy needs --weights DIR (left/straight/right.rsuw)")
-        })?;
-        Box::new(hil_sim::sil::InProcess::load(
-            &setup.map,
-            dir,
-            !a.no_safety,
-        )?)
-    } else {
-        controller(&a.controller)?
+    let make = || -> anyhow::Result<Box<dyn controllers::Controller + Send>> {
+        if a.controller == "policy" {
+            let dir = a.weights.as_ref().ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--controller policy needs --weights DIR (left/straight/right.rsuw)"
+                )
+            })?;
+            Ok(Box::new(hil_sim::sil::InProcess::load(
+                &setup.map,
+                dir,
+                !a.no_safety,
+            )?))
+        } else {
+            controller(&a.controller)
+        }
     };
     let start = Instant::now();
-    let results = run_episodes(&setup, ctl.as_mut(), a.cavs, a.episodes, a.seed);
-    let summary = summary(
+    let results = episode::run_many(&setup, make, a.cavs, a.episodes, a.seed, a.threads, true)?;
+    let summary = episode::summary(
         &setup,
         &a.controller,
         a.cavs,
@@ -234,133 +245,7 @@ fn episodes(a: &EpisodesArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs episodes `seed .. seed + episodes` with a progress bar on stderr (after 2 s).
-fn run_episodes(
-    setup: &Setup,
-    ctl: &mut dyn controllers::Controller,
-    cavs: usize,
-    episodes: u64,
-    seed: u64,
-) -> Vec<episode::EpisodeResult> {
-    let start = Instant::now();
-    let mut last_print = start;
-    let tty = std::io::stderr().is_terminal();
-    let mut results = Vec::with_capacity(episodes as usize);
-    for i in 0..episodes {
-        let (r, _) = episode::run(setup, ctl, cavs, seed.wrapping_add(i), false);
-        results.push(r);
-        let now = Instant::now();
-        if now.duration_since(start).as_secs_f64() > 2.0
-            && now.duration_since(last_print).as_secs_f64() > 1.0
-        {
-            last_print = now;
-            let done = i + 1;
-            let width = 30;
-            let filled = (done * width / episodes) as usize;
-            let bar = format!(
-                "[{}{}] {done}/{} episodes, {:.0} s",
-                "=".repeat(filled),
-                " ".repeat(width as usize - filled),
-                episodes,
-                now.duration_since(start).as_secs_f64()
-            );
-            if tty {
-                eprint!("\r{bar}");
-            } else {
-                eprintln!("{bar}");
-            }
-        }
-    }
-    if tty && start.elapsed().as_secs_f64() > 2.0 {
-        eprintln!();
-    }
-    results
-}
-
-/// The episode summary every command prints (keys documented in the README).
-fn summary(
-    setup: &Setup,
-    controller: &str,
-    cavs: usize,
-    seed: u64,
-    results: &[episode::EpisodeResult],
-    wall: f64,
-) -> serde_json::Value {
-    let n = results.len() as u64;
-    let count = |o: Outcome| results.iter().filter(|r| r.outcome == o).count() as u64;
-    let (collisions, timeouts, off_road) = (
-        count(Outcome::Collision),
-        count(Outcome::Timeout),
-        count(Outcome::OffRoad),
-    );
-    let failures = collisions + timeouts + off_road;
-    let travel: Vec<f64> = results
-        .iter()
-        .flat_map(|r| r.travel_times.iter().copied())
-        .collect();
-    let (tt_mean, tt_half) = stats::mean_ci95(&travel);
-    let vsteps: u64 = results.iter().map(|r| r.vehicle_steps).sum();
-    let mut pairs = std::collections::BTreeMap::<String, u64>::new();
-    for c in results.iter().filter_map(|r| r.collision) {
-        *pairs.entry(c.pair()).or_default() += 1;
-    }
-    let occluded = results
-        .iter()
-        .filter(|r| r.collision.is_some_and(|c| c.cav_involved && c.occluded))
-        .count();
-    let cav_collisions = results
-        .iter()
-        .filter(|r| r.collision.is_some_and(|c| c.cav_involved))
-        .count();
-    let timed = results.iter().filter(|r| r.timed_conflict).count();
-    let hidden = results
-        .iter()
-        .filter(|r| r.hidden_conflict_at_decision)
-        .count();
-    let ttc: Vec<f64> = results
-        .iter()
-        .map(|r| r.min_ttc)
-        .filter(|t| t.is_finite())
-        .collect();
-    let rms: Vec<f64> = results.iter().map(|r| r.rms_jerk).collect();
-    let ci = stats::wilson95(failures, n);
-    let fin = |x: f64| {
-        if x.is_finite() {
-            serde_json::json!(x)
-        } else {
-            serde_json::Value::Null
-        }
-    };
-    serde_json::json!({
-        "map": setup.map.name,
-        "controller": controller,
-        "cavs": cavs,
-        "seed": seed,
-        "episodes": n,
-        "failures": failures,
-        "collisions": collisions,
-        "timeouts": timeouts,
-        "off_road": off_road,
-        "failure_rate": failures as f64 / n as f64,
-        "failure_rate_ci95": ci,
-        "cav_collisions": cav_collisions,
-        "cav_collisions_with_occluded": occluded,
-        "collisions_by_pair": pairs,
-        "mean_travel_time_s": fin(tt_mean),
-        "mean_travel_time_ci95_half_s": fin(tt_half),
-        "median_min_ttc_s": fin(median(&ttc)),
-        "mean_rms_jerk_mps3": fin(stats::mean_ci95(&rms).0),
-        "timed_conflict_episodes": timed,
-        "hidden_conflict_at_decision_episodes": hidden,
-        "watchdog_steps": results.iter().map(|r| r.watchdog_steps).sum::<u64>(),
-        "v2i_lost": results.iter().map(|r| r.v2i_lost).sum::<u64>(),
-        "vehicle_steps": vsteps,
-        "wall_s": wall,
-        "vehicle_steps_per_s": vsteps as f64 / wall.max(1e-9),
-    })
-}
-
-fn controller(name: &str) -> anyhow::Result<Box<dyn controllers::Controller>> {
+fn controller(name: &str) -> anyhow::Result<Box<dyn controllers::Controller + Send>> {
     controllers::by_name(name).ok_or_else(|| {
         anyhow::anyhow!(
             "unknown controller '{name}': expected one of {}, policy",
@@ -611,8 +496,8 @@ fn sil(a: &SilArgs) -> anyhow::Result<()> {
     let setup = setup(&a.common)?;
     let mut session = open_session(&setup, a.weights.as_deref(), &a.link)?;
     let start = Instant::now();
-    let results = run_episodes(&setup, &mut session.link, a.cavs, a.episodes, a.seed);
-    let mut s = summary(
+    let results = episode::run_seeds(&setup, &mut session.link, a.cavs, a.episodes, a.seed, true);
+    let mut s = episode::summary(
         &setup,
         "sil",
         a.cavs,
@@ -707,8 +592,11 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for cavs in 1..=3usize {
         eprintln!("demo: {} episodes with {cavs} CAV(s) …", a.episodes);
-        let results = run_episodes(&setup, &mut session.link, cavs, a.episodes, 1);
-        rows.push((cavs, summary(&setup, "sil", cavs, 1, &results, 0.0)));
+        let results = episode::run_seeds(&setup, &mut session.link, cavs, a.episodes, 1, true);
+        rows.push((
+            cavs,
+            episode::summary(&setup, "sil", cavs, 1, &results, 0.0),
+        ));
     }
     let wall = start.elapsed().as_secs_f64();
     let r = sil_report(session)?;
@@ -749,15 +637,6 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
         us(&r["round_trip_us"]["p50_us"]), us(&r["round_trip_us"]["p99_us"]),
         r["deadline_misses"], r["safety_overrides"], r["rt_allocations"])?;
     Ok(())
-}
-
-fn median(xs: &[f64]) -> f64 {
-    if xs.is_empty() {
-        return f64::NAN;
-    }
-    let mut v = xs.to_vec();
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }
 
 fn main() -> ExitCode {
