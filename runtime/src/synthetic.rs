@@ -5,6 +5,7 @@
 use core::f32::consts::{FRAC_PI_2, PI};
 
 use crate::geometry::{wrap_angle, JunctionGeometry, RouteMap, RoutePath};
+use crate::obs::{Observation, CLIP, K_VEH, OBS_DIM, PED_AT, PED_DIM, P_PED, VEH_AT, VEH_DIM};
 use crate::rng::Rng;
 use crate::wire::{BevFrame, BevObject, CavReport, ObjectClass, MAX_CAVS, MAX_OBJECTS};
 use weights::Role;
@@ -200,6 +201,38 @@ pub fn busy_frame(seed: u64, cavs: usize, objects: usize, map: &RouteMap) -> Bev
         let _ = f.push_object(o);
     }
     f
+}
+
+/// A random observation that looks like the builder's output (for tests of networks that read
+/// observations): values within ±1.5, the first `veh_present` vehicle slots and `ped_present`
+/// pedestrian slots present, padded slots all zero, and now and then one slot at the clip
+/// limit.
+pub fn random_observation(rng: &mut Rng, veh_present: usize, ped_present: usize) -> Observation {
+    let mut o = Observation::ZERO;
+    for v in o.values.iter_mut() {
+        *v = rng.range(-1.5, 1.5) as f32;
+    }
+    for k in 0..K_VEH {
+        let at = VEH_AT + k * VEH_DIM;
+        if k < veh_present {
+            o.values[at] = 1.0;
+        } else {
+            o.values[at..at + VEH_DIM].fill(0.0);
+        }
+    }
+    for p in 0..P_PED {
+        let at = PED_AT + p * PED_DIM;
+        if p < ped_present {
+            o.values[at] = 1.0;
+        } else {
+            o.values[at..at + PED_DIM].fill(0.0);
+        }
+    }
+    if rng.uniform() < 0.2 {
+        let i = rng.below(OBS_DIM as u64) as usize;
+        o.values[i] = if rng.uniform() < 0.5 { CLIP } else { -CLIP };
+    }
+    o
 }
 
 #[cfg(test)]

@@ -17,14 +17,25 @@
 //! - [`offline`]: the stage end to end — data split, training, export to weight files, and
 //!   `reward_vs_dataset_pct`; [`plot`] draws its curves. The binary `rsu-train offline` runs it.
 //!
-//! Still to come: the online MAPPO stage (issue 6).
+//! The online stage (issue 6):
+//!
+//! - [`mappo`]: multi-agent PPO with role actors, a shared centralised critic, self-attention
+//!   and prioritized replay, on hil_sim's RL interface.
+//! - [`online`]: the stage end to end (curriculum, rollouts, updates, log rows); the binary
+//!   `rsu-train online` runs it.
+//!
+//! Evaluation: [`eval`] judges a policy on the deployed code path (the runtime in-process as
+//! the controller of seeded hil_sim episodes, over threads); `rsu-train eval` runs it.
 #![warn(missing_docs)]
 
 pub mod cql;
+pub mod eval;
 pub mod frames;
 pub mod ind;
+pub mod mappo;
 pub mod nn;
 pub mod offline;
+pub mod online;
 pub mod plot;
 pub mod scenes;
 pub mod transitions;

@@ -518,31 +518,15 @@ pub fn export(actor: &Actor<f32>, role: Role, hidden: &[usize]) -> WeightFile {
         action_low: [l.low[0] as f32, l.low[1] as f32],
         action_high: [l.high[0] as f32, l.high[1] as f32],
     };
-    let mut file = WeightFile::zeros(arch.header(role));
-    let mut at = 0;
-    for t in &mut file.tensors {
-        let n = t.data.len();
-        t.data.copy_from_slice(&actor.params.data[at..at + n]);
-        at += n;
-    }
-    debug_assert_eq!(at, actor.params.data.len());
-    file
+    crate::mappo::weight_file(&actor.params.data, role, &arch)
 }
 
 /// The trainer's own forward pass in physical units (`[m/s², rad/s]`), for the parity test.
 pub fn actor_actions(actor: &Actor<f32>, obs: &[Observation]) -> Vec<[f32; 2]> {
     let o = Array2::from_shape_fn((obs.len(), OBS_DIM), |(i, j)| obs[i].values[j]);
     let a = actor.act(o);
-    let l = ActionLimits::default();
     (0..obs.len())
-        .map(|i| {
-            let mut out = [0.0f32; 2];
-            for j in 0..2 {
-                let (lo, hi) = (l.low[j] as f32, l.high[j] as f32);
-                out[j] = lo + (a[[i, j]] + 1.0) / 2.0 * (hi - lo);
-            }
-            out
-        })
+        .map(|i| crate::mappo::to_limits([a[[i, 0]], a[[i, 1]]]))
         .collect()
 }
 

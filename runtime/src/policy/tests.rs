@@ -1,37 +1,6 @@
 use super::*;
-use crate::obs::{build, validate_frame, CLIP};
+use crate::obs::{build, validate_frame};
 use crate::synthetic;
-
-/// Random observations that look like the builder's output: values within the clip range,
-/// `present` flags 0 or 1, and padded slots all zero.
-fn random_obs(rng: &mut Rng, veh_present: usize, ped_present: usize) -> Observation {
-    let mut o = Observation::ZERO;
-    for v in o.values.iter_mut() {
-        *v = rng.range(-1.5, 1.5) as f32;
-    }
-    for k in 0..K_VEH {
-        let at = VEH_AT + k * VEH_DIM;
-        if k < veh_present {
-            o.values[at] = 1.0;
-        } else {
-            o.values[at..at + VEH_DIM].fill(0.0);
-        }
-    }
-    for p in 0..P_PED {
-        let at = PED_AT + p * PED_DIM;
-        if p < ped_present {
-            o.values[at] = 1.0;
-        } else {
-            o.values[at..at + PED_DIM].fill(0.0);
-        }
-    }
-    // Now and then an extreme but legal value.
-    if rng.uniform() < 0.2 {
-        let i = rng.below(OBS_DIM as u64) as usize;
-        o.values[i] = if rng.uniform() < 0.5 { CLIP } else { -CLIP };
-    }
-    o
-}
 
 fn max_err(policy: &mut Policy, file: &WeightFile, batch: &[Observation]) -> f64 {
     let mut actions = [Action::default(); MAX_CAVS];
@@ -85,7 +54,7 @@ fn forward_matches_the_reference_on_thousands_of_inputs() {
                             // Include fully padded (no vehicles, no pedestrians) token sets.
                             let v = rng.below(K_VEH as u64 + 1) as usize;
                             let q = rng.below(P_PED as u64 + 1) as usize;
-                            random_obs(&mut rng, v, q)
+                            synthetic::random_observation(&mut rng, v, q)
                         })
                         .collect();
                     let err = max_err(&mut p, &file, &batch);
@@ -132,7 +101,7 @@ fn batched_equals_one_at_a_time() {
     let file = random_weights(Role::Left, 3, &Architecture::default());
     let mut p = Policy::new(&file).unwrap();
     let batch: Vec<Observation> = (0..MAX_CAVS)
-        .map(|i| random_obs(&mut rng, i, i % 5))
+        .map(|i| synthetic::random_observation(&mut rng, i, i % 5))
         .collect();
     let mut together = [Action::default(); MAX_CAVS];
     p.forward(&batch, &mut together).unwrap();
@@ -172,7 +141,9 @@ fn zero_output_projection_leaves_the_mlp_policy_unchanged() {
         Policy::new(&mlp).unwrap(),
         Policy::new(&with).unwrap(),
     );
-    let batch: Vec<Observation> = (0..4).map(|i| random_obs(&mut rng, 2 * i, i)).collect();
+    let batch: Vec<Observation> = (0..4)
+        .map(|i| synthetic::random_observation(&mut rng, 2 * i, i))
+        .collect();
     let (mut xa, mut xb, mut xc) = (
         [Action::default(); 4],
         [Action::default(); 4],
@@ -196,7 +167,7 @@ fn actions_stay_within_the_limits() {
     let file = random_weights(Role::Left, 1, &arch);
     let mut p = Policy::new(&file).unwrap();
     for _ in 0..200 {
-        let mut o = random_obs(&mut rng, 8, 4);
+        let mut o = synthetic::random_observation(&mut rng, 8, 4);
         for v in o.values.iter_mut() {
             *v *= 3.0; // push the pre-activations far out
         }
@@ -270,7 +241,9 @@ fn constant_weights_give_their_action_whatever_the_input() {
     let file = constant_weights(Role::Straight, &arch, 0.0, 0.0).unwrap();
     let mut p = Policy::new(&file).unwrap();
     let mut rng = Rng::new(5);
-    let obs: Vec<Observation> = (0..4).map(|i| random_obs(&mut rng, i * 2, i)).collect();
+    let obs: Vec<Observation> = (0..4)
+        .map(|i| synthetic::random_observation(&mut rng, i * 2, i))
+        .collect();
     let mut a = [Action::default(); 4];
     p.forward(&obs, &mut a).unwrap();
     for x in a {

@@ -6,6 +6,15 @@
 //!   `right.rsuw`, a CSV log per role, `offline.svg` (the curves), `config.json` (the
 //!   configuration used) and `summary.json`, and prints the summary on stdout. Progress goes to
 //!   stderr. Exit 2 on bad input, with a message naming it.
+//! - `rsu-train online --init DIR --out DIR [--config FILE] [--episodes N] [--seed S]
+//!   [--no-pretrain] [--no-attention] [--shared-actor]`: the online stage (MAPPO, see
+//!   `trainer::mappo`) from the offline actors in `--init`. Writes `left/straight/right.rsuw`,
+//!   `online.csv` (one row per update), `online.svg` (reward and success rate over episodes,
+//!   losses), `config.json`, `summary.json` and `checkpoints/ep_NNNNN/` (valid weight files).
+//! - `rsu-train eval --weights DIR --map M --cavs N --episodes E --seed S [--no-safety]
+//!   [--threads T] [--config FILE] [--json]`: the policy on the deployed code path (the
+//!   runtime in-process drives seeded hil_sim episodes; see `trainer::eval`), one summary object
+//!   on stdout. Exit 2 on bad input.
 
 use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
@@ -19,6 +28,7 @@ use weights::Role;
 use hil_sim::reward::RewardWeights;
 use trainer::cql::CqlConfig;
 use trainer::offline::{self, LogRow, LOG_COLUMNS};
+use trainer::online::{OnlineConfig, OnlineRow, ONLINE_COLUMNS};
 use trainer::plot;
 
 #[derive(Parser)]
@@ -32,6 +42,10 @@ struct Cli {
 enum Cmd {
     /// Offline stage: CQL + BC per role from inD-format recordings.
     Offline(OfflineArgs),
+    /// Evaluation on the deployed code path: the runtime in-process drives seeded episodes.
+    Eval(EvalArgs),
+    /// Online stage: MAPPO in hil_sim from the offline actors.
+    Online(OnlineArgs),
 }
 
 #[derive(clap::Args)]
@@ -345,10 +359,319 @@ fn run_offline(a: &OfflineArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// Directory with left.rsuw, straight.rsuw and right.rsuw.
+    #[arg(long)]
+    weights: PathBuf,
+    /// cross4 | skew | PATH.net.xml:JUNCTION_ID
+    #[arg(long, default_value = "cross4")]
+    map: String,
+    /// CAVs per episode (1–8).
+    #[arg(long, default_value_t = 1)]
+    cavs: usize,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 100)]
+    episodes: u64,
+    /// Seed of the first episode; episode i uses seed + i (as in `hil-sim episodes`).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Switch the runtime's safety filter off.
+    #[arg(long)]
+    no_safety: bool,
+    /// Threads, each with its own controller (the summary is the same for any number, timing
+    /// aside).
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// JSON file overriding fields of hil_sim's configuration.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Print one JSON object on one line instead of pretty-printed.
+    #[arg(long)]
+    json: bool,
+}
+
+fn run_eval(a: &EvalArgs) -> anyhow::Result<()> {
+    let opts = trainer::eval::EvalOptions {
+        weights: a.weights.clone(),
+        map: a.map.clone(),
+        cavs: a.cavs,
+        episodes: a.episodes,
+        seed: a.seed,
+        safety: !a.no_safety,
+        threads: a.threads,
+        config: a.config.clone(),
+        progress: true,
+    };
+    let summary = trainer::eval::evaluate(&opts)?;
+    let mut out = std::io::stdout().lock();
+    if a.json {
+        writeln!(out, "{summary}")?;
+    } else {
+        writeln!(out, "{}", serde_json::to_string_pretty(&summary)?)?;
+    }
+    Ok(())
+}
+
+#[derive(clap::Args)]
+struct OnlineArgs {
+    /// Directory with the offline actors left.rsuw, straight.rsuw and right.rsuw (not needed
+    /// with --no-pretrain).
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Output directory (created if missing).
+    #[arg(long)]
+    out: PathBuf,
+    /// JSON file overriding configuration fields: {"mappo": {...}, "sim": {...}}.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Training episodes (overrides `mappo.episodes`).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Ablation: fresh actors, online training only.
+    #[arg(long)]
+    no_pretrain: bool,
+    /// Ablation: no self-attention branch in actors and critic.
+    #[arg(long)]
+    no_attention: bool,
+    /// Ablation: one actor for every role.
+    #[arg(long)]
+    shared_actor: bool,
+}
+
+fn read_online_config(a: &OnlineArgs) -> anyhow::Result<OnlineConfig> {
+    let mut cfg: OnlineConfig = match &a.config {
+        None => OnlineConfig::default(),
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read config {}", p.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("config {}", p.display()))?
+        }
+    };
+    if let Some(n) = a.episodes {
+        if n == 0 {
+            anyhow::bail!("--episodes must be at least 1");
+        }
+        cfg.mappo.episodes = n;
+    }
+    cfg.mappo.attention &= !a.no_attention;
+    cfg.mappo.shared_actor |= a.shared_actor;
+    cfg.mappo.validate()?;
+    cfg.sim
+        .validate()
+        .map_err(|e| anyhow::anyhow!("config: sim: {e}"))?;
+    Ok(cfg)
+}
+
+/// The three actors of a directory, each checked to be a valid file for its role.
+fn read_actors(dir: &Path) -> anyhow::Result<[weights::WeightFile; 3]> {
+    let read = |role: Role| -> anyhow::Result<weights::WeightFile> {
+        let p = dir.join(format!("{}.rsuw", role.name()));
+        let bytes =
+            std::fs::read(&p).with_context(|| format!("--init: cannot read {}", p.display()))?;
+        let file = runtime::policy::parse_weights(&bytes)
+            .map_err(|e| anyhow::anyhow!("--init: {}: {e}", p.display()))?;
+        if file.header.role != role {
+            anyhow::bail!(
+                "--init: {} is trained for role {}, not {}",
+                p.display(),
+                file.header.role.name(),
+                role.name()
+            );
+        }
+        Ok(file)
+    };
+    Ok([read(Role::Left)?, read(Role::Straight)?, read(Role::Right)?])
+}
+
+fn write_policy(dir: &Path, files: &[weights::WeightFile; 3]) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    for f in files {
+        let p = dir.join(format!("{}.rsuw", f.header.role.name()));
+        let bytes = f
+            .to_bytes()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+        std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    Ok(())
+}
+
+fn write_online_log(out: &Path, rows: &[OnlineRow]) -> anyhow::Result<()> {
+    let mut csv = String::from(ONLINE_COLUMNS);
+    csv.push('\n');
+    for r in rows {
+        csv.push_str(&r.csv());
+        csv.push('\n');
+    }
+    let p = out.join("online.csv");
+    std::fs::write(&p, csv).with_context(|| format!("cannot write {}", p.display()))?;
+    type Metric = (&'static str, fn(&OnlineRow) -> f64);
+    let metrics: [Metric; 6] = [
+        ("episode reward per CAV", |r| r.reward),
+        ("success rate", |r| r.success_rate),
+        ("critic loss", |r| r.stats.critic_loss),
+        ("actor loss", |r| r.stats.actor_loss),
+        ("entropy", |r| r.stats.entropy),
+        ("approx. KL", |r| r.stats.approx_kl),
+    ];
+    let points: Vec<Vec<(f64, f64)>> = metrics
+        .iter()
+        .map(|(_, f)| rows.iter().map(|r| (r.episodes as f64, f(r))).collect())
+        .collect();
+    // Moving averages over the last 5 updates, for the two curves of the paper's Fig. 5.
+    let smooth: Vec<Vec<(f64, f64)>> = points[..2]
+        .iter()
+        .map(|pts| {
+            (0..pts.len())
+                .map(|i| {
+                    let w = &pts[i.saturating_sub(4)..=i];
+                    (
+                        pts[i].0,
+                        w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64,
+                    )
+                })
+                .collect()
+        })
+        .collect();
+    // The deployed (deterministic) policy on fixed seeds, where evaluated.
+    let evals: [Vec<(f64, f64)>; 2] = [
+        rows.iter()
+            .filter_map(|r| Some((r.episodes as f64, r.eval_reward?)))
+            .collect(),
+        rows.iter()
+            .filter_map(|r| Some((r.episodes as f64, r.eval_success_rate?)))
+            .collect(),
+    ];
+    let panels: Vec<plot::Panel<'_>> = metrics
+        .iter()
+        .zip(&points)
+        .enumerate()
+        .map(|(i, ((title, _), pts))| {
+            let mut series = vec![plot::Series {
+                name: "per update",
+                points: pts,
+            }];
+            if let Some(sm) = smooth.get(i) {
+                series.push(plot::Series {
+                    name: "mean of 5 updates",
+                    points: sm,
+                });
+            }
+            if let Some(ev) = evals.get(i) {
+                series.push(plot::Series {
+                    name: "deterministic policy, evaluation seeds",
+                    points: ev,
+                });
+            }
+            plot::Panel {
+                title,
+                x_label: "training episodes",
+                series,
+            }
+        })
+        .collect();
+    let p = out.join("online.svg");
+    std::fs::write(&p, plot::svg("Online stage: MAPPO", &panels, 2))
+        .with_context(|| format!("cannot write {}", p.display()))?;
+    Ok(())
+}
+
+fn run_online(a: &OnlineArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let cfg = read_online_config(a)?;
+    let init = match (&a.init, a.no_pretrain) {
+        (_, true) => None,
+        (Some(dir), false) => Some(read_actors(dir)?),
+        (None, false) => {
+            anyhow::bail!("--init DIR (the offline actors) is needed, or --no-pretrain")
+        }
+    };
+    let (_, warnings) = trainer::online::load_maps(&cfg)?;
+    for w in &warnings {
+        eprintln!("warning: {w}");
+    }
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    std::fs::write(
+        a.out.join("config.json"),
+        serde_json::to_string_pretty(&cfg)? + "\n",
+    )?;
+    let tty = std::io::stderr().is_terminal();
+    let total = cfg.mappo.episodes;
+    let every = cfg.mappo.checkpoint_every;
+    let mut rows: Vec<OnlineRow> = Vec::new();
+    let learner = trainer::online::run(&cfg, init.as_ref(), a.seed, |learner, row| {
+        rows.push(row.clone());
+        let prev = row.episodes - row.batch_episodes;
+        if every > 0 && row.episodes / every > prev / every {
+            let dir = a
+                .out
+                .join("checkpoints")
+                .join(format!("ep_{:05}", row.episodes));
+            write_policy(&dir, &learner.export())?;
+        }
+        write_online_log(&a.out, &rows)?;
+        let line = format!(
+            "online [{}/{total} episodes] {} · {} CAV · reward {:.2} · success {:.0} %{} · kl {:.4} · σ {:.3} · {:.0} s",
+            row.episodes,
+            row.map,
+            row.cavs,
+            row.reward,
+            100.0 * row.success_rate,
+            row.eval_success_rate
+                .map_or(String::new(), |x| format!(" (deterministic {:.0} %)", 100.0 * x)),
+            row.stats.approx_kl,
+            row.stats.std,
+            started.elapsed().as_secs_f64()
+        );
+        let mut err = std::io::stderr().lock();
+        if tty {
+            let _ = write!(err, "\r{line}\x1b[K");
+        } else {
+            let _ = writeln!(err, "{line}");
+        }
+        Ok(())
+    })?;
+    if tty {
+        eprintln!();
+    }
+    write_policy(&a.out, &learner.export())?;
+    let tail = &rows[rows.len() - rows.len().div_ceil(10)..];
+    let tail_eps: usize = tail.iter().map(|r| r.batch_episodes).sum();
+    let tail_success: f64 = tail
+        .iter()
+        .map(|r| r.success_rate * r.batch_episodes as f64)
+        .sum::<f64>()
+        / tail_eps.max(1) as f64;
+    let summary = serde_json::json!({
+        "command": "online",
+        "seed": a.seed,
+        "init": a.init.as_ref().map(|p| p.display().to_string()),
+        "pretrained": init.is_some(),
+        "attention": cfg.mappo.attention,
+        "shared_actor": cfg.mappo.shared_actor,
+        "episodes": rows.last().map_or(0, |r| r.episodes),
+        "updates": rows.len(),
+        "maps_left_out": warnings,
+        "last_tenth_episodes": tail_eps,
+        "last_tenth_success_rate": tail_success,
+        "seconds_total": offline::seconds_since(started),
+    });
+    let json = serde_json::to_string_pretty(&summary)?;
+    std::fs::write(a.out.join("summary.json"), json.clone() + "\n")?;
+    println!("{json}");
+    Ok(())
+}
+
 fn main() {
     let cli = Cli::parse();
     let result = match &cli.cmd {
         Cmd::Offline(a) => run_offline(a),
+        Cmd::Eval(a) => run_eval(a),
+        Cmd::Online(a) => run_online(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -1,0 +1,224 @@
+//! The online stage end to end: the curriculum over maps and CAV counts, rollouts and updates
+//! ([`crate::mappo`]), and one log row per update. The binary `rsu-train online` adds the files
+//! (weights, CSV, plot, checkpoints) around [`run`].
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use hil_sim::config::SimConfig;
+use hil_sim::env::Env;
+use hil_sim::episode::{Outcome, Setup};
+use weights::WeightFile;
+
+use crate::mappo::{EpisodeRollout, Learner, MappoConfig, UpdateStats};
+
+/// Everything configurable in the online stage (the `--config` file: both parts optional).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnlineConfig {
+    /// The learner.
+    pub mappo: MappoConfig,
+    /// The plant (traffic, pedestrians, sensors, reward weights …), hil_sim's configuration.
+    pub sim: SimConfig,
+}
+
+/// Why the online stage cannot run.
+#[derive(Debug, thiserror::Error)]
+pub enum OnlineError {
+    /// A configuration field is out of range.
+    #[error(transparent)]
+    Config(#[from] crate::cql::ConfigError),
+    /// The plant's configuration is out of range.
+    #[error("sim config: {0}")]
+    Sim(String),
+    /// No configured map could be loaded.
+    #[error("no map to train on: {0}")]
+    NoMap(String),
+    /// An environment could not be made.
+    #[error(transparent)]
+    Env(#[from] hil_sim::env::EnvError),
+}
+
+/// One row of the online log: one update.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct OnlineRow {
+    /// Update number, from 1.
+    pub update: usize,
+    /// Training episodes done after this update.
+    pub episodes: usize,
+    /// The map of this update's episodes.
+    pub map: String,
+    /// CAVs per episode.
+    pub cavs: usize,
+    /// Episodes in this update.
+    pub batch_episodes: usize,
+    /// Mean over its episodes of the reward summed over the CAVs, per CAV.
+    pub reward: f64,
+    /// Share of its episodes that ended in success.
+    pub success_rate: f64,
+    /// Its episodes that ended in a collision.
+    pub collisions: usize,
+    /// … with a CAV off the road.
+    pub off_road: usize,
+    /// … by timeout.
+    pub timeouts: usize,
+    /// The update's losses and statistics.
+    pub stats: UpdateStats,
+    /// Success rate of the deterministic policy on the evaluation seeds, when evaluated.
+    pub eval_success_rate: Option<f64>,
+    /// Its mean episode reward per CAV.
+    pub eval_reward: Option<f64>,
+    /// Seconds of rollouts.
+    pub rollout_s: f64,
+    /// Seconds of the update.
+    pub update_s: f64,
+}
+
+/// The CSV header of [`OnlineRow::csv`].
+pub const ONLINE_COLUMNS: &str = "update,episodes,map,cavs,batch_episodes,reward,success_rate,\
+collisions,off_road,timeouts,transitions,actor_loss,critic_loss,entropy,approx_kl,clip_frac,std,\
+actors_trained,eval_success_rate,eval_reward,rollout_s,update_s";
+
+impl OnlineRow {
+    /// The row as CSV (the map name quoted).
+    pub fn csv(&self) -> String {
+        let s = &self.stats;
+        format!(
+            "{},{},\"{}\",{},{},{:.6},{:.4},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.4},{:.5},{},{},{},{:.3},{:.3}",
+            self.update,
+            self.episodes,
+            self.map.replace('"', "'"),
+            self.cavs,
+            self.batch_episodes,
+            self.reward,
+            self.success_rate,
+            self.collisions,
+            self.off_road,
+            self.timeouts,
+            s.transitions,
+            s.actor_loss,
+            s.critic_loss,
+            s.entropy,
+            s.approx_kl,
+            s.clip_frac,
+            s.std,
+            s.actors_trained,
+            self.eval_success_rate.map_or(String::new(), |x| format!("{x:.4}")),
+            self.eval_reward.map_or(String::new(), |x| format!("{x:.6}")),
+            self.rollout_s,
+            self.update_s
+        )
+    }
+}
+
+/// The maps of the configuration that load, with a warning for each that does not (a CARLA
+/// map whose file is absent, say). Fails only if none loads.
+pub fn load_maps(cfg: &OnlineConfig) -> Result<(Vec<Setup>, Vec<String>), OnlineError> {
+    let mut setups = Vec::new();
+    let mut warnings = Vec::new();
+    for spec in &cfg.mappo.maps {
+        match hil_sim::map::load(spec) {
+            Ok(m) => setups.push(Setup::new(m, cfg.sim.clone())),
+            Err(e) => warnings.push(format!("map {spec} left out: {e}")),
+        }
+    }
+    if setups.is_empty() {
+        return Err(OnlineError::NoMap(warnings.join("; ")));
+    }
+    Ok((setups, warnings))
+}
+
+/// Summary of a batch of rollouts.
+fn outcomes(rollouts: &[EpisodeRollout]) -> (f64, f64, [usize; 3]) {
+    let n = rollouts.len().max(1) as f64;
+    let reward = rollouts.iter().map(|r| r.reward_per_cav).sum::<f64>() / n;
+    let count = |o: Outcome| rollouts.iter().filter(|r| r.outcome == o).count();
+    let success = count(Outcome::Success) as f64 / n;
+    (
+        reward,
+        success,
+        [
+            count(Outcome::Collision),
+            count(Outcome::OffRoad),
+            count(Outcome::Timeout),
+        ],
+    )
+}
+
+/// Runs the online stage: `cfg.mappo.episodes` training episodes from the actors `init`
+/// (`None`: fresh ones), seeded by `seed`. `on_update` sees the learner and the log row after
+/// every update (the CLI writes its files there) and may stop the run with an error.
+pub fn run(
+    cfg: &OnlineConfig,
+    init: Option<&[WeightFile; 3]>,
+    seed: u64,
+    mut on_update: impl FnMut(&Learner, &OnlineRow) -> anyhow::Result<()>,
+) -> anyhow::Result<Learner> {
+    cfg.mappo.validate().map_err(OnlineError::from)?;
+    cfg.sim
+        .validate()
+        .map_err(|e| OnlineError::Sim(e.to_string()))?;
+    let (setups, _) = load_maps(cfg)?;
+    let m = &cfg.mappo;
+    let mut learner = Learner::new(m.clone(), init, seed);
+    let mut pools: BTreeMap<(usize, usize), Vec<Env>> = BTreeMap::new();
+    let mut evals: BTreeMap<usize, Env> = BTreeMap::new();
+    let mut done = 0usize;
+    let mut update = 0usize;
+    while done < m.episodes {
+        let map = update % setups.len();
+        let cavs = m.cavs_at(done);
+        let count = m.envs.min(m.episodes - done);
+        let pool = match pools.entry((map, cavs)) {
+            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::btree_map::Entry::Vacant(e) => {
+                let env = Env::new(&setups[map], cavs).map_err(OnlineError::from)?;
+                e.insert(vec![env; m.envs])
+            }
+        };
+        let t0 = Instant::now();
+        let rollouts = learner.collect(&mut pool[..count], done);
+        let rollout_s = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let stats = learner.update(&rollouts, done as f64 / m.episodes as f64);
+        let update_s = t1.elapsed().as_secs_f64();
+        done += count;
+        update += 1;
+        let (reward, success_rate, [collisions, off_road, timeouts]) = outcomes(&rollouts);
+        let (eval_success_rate, eval_reward) =
+            if m.eval_every > 0 && (update.is_multiple_of(m.eval_every) || done >= m.episodes) {
+                if !evals.contains_key(&cavs) {
+                    evals.insert(cavs, Env::new(&setups[0], cavs).map_err(OnlineError::from)?);
+                }
+                let env = evals.get_mut(&cavs).expect("just inserted");
+                let seeds: Vec<u64> = (1..=m.eval_episodes as u64).collect();
+                let r = learner.evaluate(env, &seeds);
+                let n = r.len().max(1) as f64;
+                let ok = r.iter().filter(|x| x.1 == Outcome::Success).count() as f64;
+                (Some(ok / n), Some(r.iter().map(|x| x.0).sum::<f64>() / n))
+            } else {
+                (None, None)
+            };
+        let row = OnlineRow {
+            update,
+            episodes: done,
+            map: setups[map].map.name.clone(),
+            cavs,
+            batch_episodes: count,
+            reward,
+            success_rate,
+            collisions,
+            off_road,
+            timeouts,
+            stats,
+            eval_success_rate,
+            eval_reward,
+            rollout_s,
+            update_s,
+        };
+        on_update(&learner, &row)?;
+    }
+    Ok(learner)
+}

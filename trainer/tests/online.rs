@@ -1,0 +1,289 @@
+//! The online stage on hil_sim: runs are byte-for-byte repeatable and independent of the
+//! thread count; the exported weights load in the runtime; bad configurations are refused by
+//! name. (The learning test of the update itself is `mappo::bandit`.)
+
+use hil_sim::config::SimConfig;
+use trainer::mappo::{MappoConfig, Stage};
+use trainer::online::{self, OnlineConfig, OnlineRow};
+use weights::Role;
+
+/// The trivial scene: cross4 with no other road user, 1 CAV, a 20 s timeout.
+fn trivial_sim() -> SimConfig {
+    let mut sim = SimConfig::default();
+    sim.traffic.major_rate_vph = 0.0;
+    sim.traffic.minor_rate_vph = 0.0;
+    sim.pedestrians.rate_per_crosswalk_ph = 0.0;
+    sim.scenario.parked_share = 0.0;
+    sim.scenario.conflict_share = 0.0;
+    sim.scenario.timeout_s = 20.0;
+    sim
+}
+
+/// A small learner for the trivial scene.
+fn tiny(episodes: usize, threads: usize) -> OnlineConfig {
+    OnlineConfig {
+        mappo: MappoConfig {
+            episodes,
+            envs: 4,
+            threads,
+            hidden: vec![32, 32],
+            critic_hidden: vec![32, 32],
+            d_model: 8,
+            heads: 2,
+            minibatch: 256,
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            critic_warmup_updates: 1,
+            init_log_std: -2.0,
+            curriculum: vec![Stage {
+                cavs: 1,
+                share: 1.0,
+            }],
+            maps: vec!["cross4".into()],
+            checkpoint_every: 0,
+            ..MappoConfig::default()
+        },
+        sim: trivial_sim(),
+    }
+}
+
+fn run_rows(cfg: &OnlineConfig, seed: u64) -> (Vec<String>, Vec<Vec<u8>>) {
+    let mut rows: Vec<OnlineRow> = Vec::new();
+    let learner = online::run(cfg, None, seed, |_, r| {
+        rows.push(r.clone());
+        Ok(())
+    })
+    .unwrap();
+    // Timing columns aside, every logged value.
+    let logged = rows
+        .iter()
+        .map(|r| {
+            let mut r = r.clone();
+            r.rollout_s = 0.0;
+            r.update_s = 0.0;
+            r.csv()
+        })
+        .collect();
+    let files = learner
+        .export()
+        .iter()
+        .map(|f| f.to_bytes().unwrap())
+        .collect();
+    (logged, files)
+}
+
+#[test]
+fn runs_repeat_byte_for_byte_and_do_not_depend_on_the_thread_count() {
+    let (log_a, w_a) = run_rows(&tiny(16, 2), 5);
+    let (log_b, w_b) = run_rows(&tiny(16, 2), 5);
+    let (log_c, w_c) = run_rows(&tiny(16, 1), 5);
+    assert_eq!(log_a, log_b);
+    assert_eq!(w_a, w_b);
+    assert_eq!(log_a, log_c, "1 and 2 threads");
+    assert_eq!(w_a, w_c, "1 and 2 threads");
+    let (log_d, _) = run_rows(&tiny(16, 2), 6);
+    assert_ne!(log_a, log_d, "another seed is another run");
+}
+
+#[test]
+fn exported_policies_load_in_the_runtime_and_keep_their_roles() {
+    let learner = online::run(&tiny(8, 2), None, 1, |_, _| Ok(())).unwrap();
+    for (file, role) in learner
+        .export()
+        .iter()
+        .zip([Role::Left, Role::Straight, Role::Right])
+    {
+        let bytes = file.to_bytes().unwrap();
+        let back = runtime::policy::parse_weights(&bytes).unwrap();
+        assert_eq!(back.header.role, role);
+        assert_eq!(back.header.d_model, 8, "the attention branch is exported");
+        runtime::policy::Policy::new(&back).unwrap();
+    }
+}
+
+#[test]
+fn a_config_without_a_loadable_map_is_refused_by_name() {
+    let mut cfg = tiny(8, 1);
+    cfg.mappo.maps = vec!["no-such-map".into()];
+    let e = online::run(&cfg, None, 1, |_, _| Ok(())).unwrap_err();
+    assert!(e.to_string().contains("no map to train on"), "{e}");
+    let mut cfg = tiny(8, 1);
+    cfg.mappo.clip = 2.0;
+    let e = online::run(&cfg, None, 1, |_, _| Ok(())).unwrap_err();
+    assert!(e.to_string().contains("clip"), "{e}");
+}
+
+mod common;
+
+/// `rsu-train online` end to end on the trivial scene, and each kind of bad input it refuses.
+#[test]
+fn the_online_command_writes_its_outputs_and_refuses_bad_input() {
+    let dir = common::scratch("online-cli");
+    let cfg = tiny(8, 2);
+    let cfg_path = dir.join("cfg.json");
+    let mut json = serde_json::to_value(&cfg).unwrap();
+    json["mappo"]["checkpoint_every"] = serde_json::json!(4);
+    std::fs::write(&cfg_path, json.to_string()).unwrap();
+    let exe = env!("CARGO_BIN_EXE_rsu-train");
+    let run = |args: &[&str]| {
+        std::process::Command::new(exe)
+            .args(args)
+            .output()
+            .expect("rsu-train runs")
+    };
+    let out = dir.join("out");
+    let o = run(&[
+        "online",
+        "--no-pretrain",
+        "--out",
+        out.to_str().unwrap(),
+        "--config",
+        cfg_path.to_str().unwrap(),
+        "--seed",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in [
+        "left.rsuw",
+        "straight.rsuw",
+        "right.rsuw",
+        "online.csv",
+        "online.svg",
+        "config.json",
+        "summary.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f} written");
+    }
+    for ep in ["ep_00004", "ep_00008"] {
+        let p = out.join("checkpoints").join(ep).join("straight.rsuw");
+        let bytes = std::fs::read(&p).unwrap();
+        runtime::policy::parse_weights(&bytes).expect("a checkpoint is a valid weight file");
+    }
+    let csv = std::fs::read_to_string(out.join("online.csv")).unwrap();
+    assert_eq!(
+        csv.lines().count(),
+        1 + 2,
+        "a header and one row per update"
+    );
+    // Fine-tuning from the run's own output works (a checkpoint with a branch as --init).
+    let again = dir.join("again");
+    let o = run(&[
+        "online",
+        "--init",
+        out.to_str().unwrap(),
+        "--out",
+        again.to_str().unwrap(),
+        "--config",
+        cfg_path.to_str().unwrap(),
+        "--episodes",
+        "4",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let expect_error = |args: &[&str], needle: &str| {
+        let o = run(args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(needle), "{args:?}: {err}");
+    };
+    let o_s = dir.join("bad").to_str().unwrap().to_string();
+    let c_s = cfg_path.to_str().unwrap().to_string();
+    expect_error(&["online", "--out", &o_s, "--config", &c_s], "--init DIR");
+    expect_error(
+        &[
+            "online",
+            "--init",
+            "/nonexistent",
+            "--out",
+            &o_s,
+            "--config",
+            &c_s,
+        ],
+        "cannot read",
+    );
+    // A directory whose files hold the wrong roles.
+    let swapped = dir.join("swapped");
+    std::fs::create_dir_all(&swapped).unwrap();
+    for (from, to) in [
+        ("left", "right"),
+        ("straight", "straight"),
+        ("right", "left"),
+    ] {
+        std::fs::copy(
+            out.join(format!("{from}.rsuw")),
+            swapped.join(format!("{to}.rsuw")),
+        )
+        .unwrap();
+    }
+    expect_error(
+        &[
+            "online",
+            "--init",
+            swapped.to_str().unwrap(),
+            "--out",
+            &o_s,
+            "--config",
+            &c_s,
+        ],
+        "is trained for role",
+    );
+    // A corrupted file.
+    let broken = dir.join("broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    for r in ["left", "straight", "right"] {
+        let mut b = std::fs::read(out.join(format!("{r}.rsuw"))).unwrap();
+        let n = b.len();
+        b[n / 2] ^= 0x55;
+        std::fs::write(broken.join(format!("{r}.rsuw")), b).unwrap();
+    }
+    expect_error(
+        &[
+            "online",
+            "--init",
+            broken.to_str().unwrap(),
+            "--out",
+            &o_s,
+            "--config",
+            &c_s,
+        ],
+        "left.rsuw",
+    );
+    expect_error(
+        &[
+            "online",
+            "--no-pretrain",
+            "--out",
+            &o_s,
+            "--config",
+            &c_s,
+            "--episodes",
+            "0",
+        ],
+        "--episodes",
+    );
+    let bad_cfg = dir.join("bad.json");
+    std::fs::write(&bad_cfg, r#"{"mappo": {"gama": 0.9}}"#).unwrap();
+    expect_error(
+        &[
+            "online",
+            "--no-pretrain",
+            "--out",
+            &o_s,
+            "--config",
+            bad_cfg.to_str().unwrap(),
+        ],
+        "gama",
+    );
+    std::fs::write(&bad_cfg, r#"{"mappo": {"gamma": 1.5}}"#).unwrap();
+    expect_error(
+        &[
+            "online",
+            "--no-pretrain",
+            "--out",
+            &o_s,
+            "--config",
+            bad_cfg.to_str().unwrap(),
+        ],
+        "gamma",
+    );
+}
