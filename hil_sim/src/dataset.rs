@@ -773,6 +773,42 @@ fn heading_degrees(rad: f64) -> String {
     fixed(d, DECIMALS)
 }
 
+/// `duration_s` of the setup's human traffic (background vehicles and pedestrians, no CAV) from
+/// `seed`, recorded: what `hil-sim dataset` writes. Also returns the collision that happened, if
+/// any (the recording keeps those road users as driven).
+pub fn record_traffic(
+    setup: &crate::episode::Setup,
+    duration_s: f64,
+    seed: u64,
+) -> (Recording, Option<crate::record::CollisionRecord>) {
+    let sched = crate::scenario::background(
+        &setup.map,
+        &setup.cfg,
+        duration_s,
+        crate::episode::sub_seed(seed, 1),
+    );
+    let mut world = crate::world::World::new(
+        std::sync::Arc::clone(&setup.map),
+        std::sync::Arc::clone(&setup.info),
+        setup.cfg.clone(),
+        crate::episode::sub_seed(seed, 4),
+    );
+    world.load_schedule(sched);
+    world.record();
+    while world.t < duration_s {
+        world.step(&[]);
+    }
+    let collision = world.collision;
+    let rec = Recording {
+        map: setup.map.name.clone(),
+        dt: setup.cfg.dt,
+        speed_limit: setup.map.speed_limit,
+        tracks: world.take_tracks(),
+        collision: None,
+    };
+    (rec, collision)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

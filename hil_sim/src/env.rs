@@ -6,8 +6,10 @@
 //! (background traffic, pedestrians, warm-up, timed conflict), except that the CAVs are driven by
 //! the actions given to [`Env::step`]: `[acceleration m/s², steering rate rad/s]` per CAV slot,
 //! applied directly (the RSU-side V2I delay is not modelled here). A CAV slot is *active* while
-//! its CAV is on the map and not yet through the junction; inactive slots get a zero
-//! observation, reward 0, and their action is ignored. The episode is done on the same outcomes
+//! its CAV is on the map, not yet through the junction, and in the RSU's frame (an observation
+//! could be built for it); inactive slots get a zero observation and reward 0. The action of an
+//! inactive slot still drives its CAV while it is on the map but not yet seen (spawned beyond
+//! the BEV range); after it is through, a human driver takes over. The episode is done on the same outcomes
 //! as the runner's (collision, a CAV off the road, all CAVs through, timeout); after that, `step`
 //! does nothing until the next `reset`.
 //!
@@ -294,7 +296,14 @@ impl Env {
                 finished,
                 collided,
                 off_road: status.off_road,
-                timed_out: outcome == Some(Outcome::Timeout) && status.exited_at.is_none(),
+                // Charged to the CAVs that ran out of their own time (or all unfinished ones
+                // when the episode's horizon ends it), not to one that just arrived.
+                timed_out: outcome == Some(Outcome::Timeout)
+                    && status.exited_at.is_none()
+                    && (w.t > self.horizon + 5.0
+                        || status
+                            .spawned_at
+                            .is_some_and(|s| w.t - s > cfg.scenario.timeout_s)),
             };
             self.last.rewards[n] = reward::reward(&cfg.reward, &step) as f32;
             self.last.info.cav[n] = step;

@@ -125,3 +125,53 @@ fn bad_sizes_are_refused() {
     env.reset(1);
     env.step(&[[f32::NAN, 0.0]]);
 }
+
+#[test]
+fn a_timeout_is_charged_only_to_the_cavs_that_ran_out_of_time() {
+    let mut cfg = SimConfig::default();
+    cfg.scenario.timeout_s = 15.0;
+    let setup = Setup::new(map::load("cross4").unwrap(), cfg.clone());
+    let mut env = Env::new(&setup, 3).unwrap();
+    let mut mixed = 0;
+    for seed in 1..=20 {
+        env.reset(seed);
+        let mut last = None;
+        // Every CAV stands still: the first to have spent 15 s on the map times out.
+        for _ in 0..2000 {
+            let out = env.step(&[[-6.0, 0.0]; 3]).clone();
+            if out.done {
+                last = Some(out);
+                break;
+            }
+        }
+        let out = last.expect("the episode ends");
+        if out.info.outcome != Some(Outcome::Timeout) {
+            continue;
+        }
+        let w = env.world();
+        let charged: Vec<bool> = (0..3).map(|n| out.info.cav[n].timed_out).collect();
+        for (n, &c) in charged.iter().enumerate() {
+            let own = w.cavs[n]
+                .spawned_at
+                .is_some_and(|s| w.t - s > cfg.scenario.timeout_s);
+            assert_eq!(
+                c,
+                own && w.cavs[n].exited_at.is_none(),
+                "seed {seed} CAV {n}"
+            );
+            let penalised = f64::from(out.rewards[n]) <= -cfg.reward.penalty;
+            assert_eq!(
+                penalised, c,
+                "seed {seed} CAV {n}: reward {}",
+                out.rewards[n]
+            );
+        }
+        if charged.iter().any(|&c| c) && !charged.iter().all(|&c| c) {
+            mixed += 1;
+        }
+    }
+    assert!(
+        mixed > 0,
+        "some timeout found one CAV out of time and another not"
+    );
+}

@@ -82,8 +82,15 @@ pub struct Stage {
     pub share: f64,
 }
 
-/// The online stage's hyper-parameters (defaults: the MAPPO paper's, Yu et al. 2022, where it
-/// gives them).
+/// The online stage's hyper-parameters. Defaults: the MAPPO paper's (Yu et al. 2022) for γ, λ,
+/// clip, epochs, gradient clip; the rest from runs measured here on cross4 with 1 CAV from the
+/// offline actors (issue 6's note has them): 32 episodes per update, actor learning rate 1e-4
+/// decaying linearly (3e-4 did not learn), initial σ 0.2 before the squash, and uniform
+/// minibatches. Prioritized replay (`per: true`) is built and tested, but in those runs it made
+/// the deployed policy worse while its weights were normalised by their maximum (success on 64
+/// fixed seeds 0.30 against 0.48 uniform after 480 episodes); with the weights rescaled per
+/// minibatch the one comparison so far was level after 350 episodes. Until it measures better
+/// it is an option, not the default.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MappoConfig {
@@ -107,6 +114,8 @@ pub struct MappoConfig {
     pub actor_lr: f64,
     /// Critic's Adam learning rate.
     pub critic_lr: f64,
+    /// Decay both learning rates linearly to zero over the run (MAPPO's `use_linear_lr_decay`).
+    pub lr_decay: bool,
     /// Entropy bonus coefficient.
     pub entropy_coef: f64,
     /// Global gradient-norm clip, per network.
@@ -115,6 +124,12 @@ pub struct MappoConfig {
     pub init_log_std: f64,
     /// Lower bound of log σ.
     pub min_log_std: f64,
+    /// Steps each agent's exploration noise is held for (1: fresh every step). Held noise
+    /// explores what matters here — seconds of acceleration or steering — instead of 0.1 s
+    /// jitters that average out; each step's action is still distributed `N(μ, σ²)` before the
+    /// squash, and PPO's ratio uses that per-step density (as generalised state-dependent
+    /// exploration does).
+    pub noise_hold_steps: usize,
     /// Normalise value targets by the running return statistics.
     pub value_norm: bool,
     /// Prioritized replay over the rollout (false: uniform shuffling).
@@ -160,26 +175,28 @@ pub const TOWN03_730: &str = "../shared/maps/carla/Town03.net.xml:730";
 impl Default for MappoConfig {
     fn default() -> Self {
         MappoConfig {
-            episodes: 400,
-            envs: 8,
+            episodes: 800,
+            envs: 32,
             threads: 2,
             gamma: 0.99,
             gae_lambda: 0.95,
             clip: 0.2,
             epochs: 5,
             minibatch: 512,
-            actor_lr: 3e-4,
+            actor_lr: 1e-4,
             critic_lr: 5e-4,
+            lr_decay: true,
             entropy_coef: 0.001,
             max_grad_norm: 10.0,
-            init_log_std: -1.0,
+            init_log_std: -1.6,
             min_log_std: -4.0,
+            noise_hold_steps: 1,
             value_norm: true,
-            per: true,
+            per: false,
             per_alpha: 0.6,
             per_beta0: 0.4,
             per_eps: 1e-3,
-            critic_warmup_updates: 2,
+            critic_warmup_updates: 3,
             hidden: vec![256, 256],
             critic_hidden: vec![256, 256],
             d_model: 64,
@@ -201,9 +218,9 @@ impl Default for MappoConfig {
                 },
             ],
             maps: vec!["cross4".into(), TOWN03_730.into()],
-            checkpoint_every: 100,
-            eval_every: 5,
-            eval_episodes: 32,
+            checkpoint_every: 200,
+            eval_every: 2,
+            eval_episodes: 64,
         }
     }
 }
@@ -255,6 +272,9 @@ impl MappoConfig {
         }
         if !(self.min_log_std.is_finite() && self.min_log_std <= self.init_log_std) {
             return bad("min_log_std", "must be finite and ≤ init_log_std");
+        }
+        if !(1..=100).contains(&self.noise_hold_steps) {
+            return bad("noise_hold_steps", "must be 1 to 100");
         }
         if !unit(self.per_alpha) {
             return bad("per_alpha", "must be in [0, 1]");
@@ -976,8 +996,13 @@ pub struct Transition {
     pub value: f32,
     /// The reward of the step.
     pub reward: f32,
-    /// The trajectory ends here.
+    /// The state after this step is absorbing (the agent got through, crashed, left the road or
+    /// ran out of time): no value follows.
     pub terminal: bool,
+    /// When the trajectory is cut off here by an end the agent did not cause (another road
+    /// user's crash, another CAV's failure, the episode's time limit): `V(s')` in return units,
+    /// the GAE bootstrap; else 0.
+    pub bootstrap: f32,
 }
 
 /// One whole episode of one environment.
@@ -1013,20 +1038,56 @@ fn log_prob(u: [f32; 2], mean: [f32; 2], log_std: [f32; 2]) -> f32 {
         .sum::<f64>() as f32
 }
 
-/// Runs one whole episode of `env` with seed `seed`, sampling from the actors
-/// (`actor_of[role]` indexes `actors`) with noise from `rng`.
-pub fn run_episode(
-    env: &mut Env,
-    seed: u64,
-    actors: &[PolicyNet],
-    actor_of: [usize; 3],
+/// The critic's values (in return units) of the agents `agents` of one step, each with the
+/// other listed agents as its peers; and those peer lists.
+fn values_of(
     critic: &CentralCritic,
     norm: &ValueNorm,
-    rng: &mut Rng,
-) -> EpisodeRollout {
+    obs: &[Observation],
+    agents: &[usize],
+) -> (Vec<Vec<Observation>>, Vec<f32>) {
+    if agents.is_empty() {
+        return (Vec::new(), Vec::new());
+    }
+    let peers: Vec<Vec<Observation>> = agents
+        .iter()
+        .map(|&n| {
+            agents
+                .iter()
+                .filter(|&&m| m != n)
+                .map(|&m| obs[m])
+                .collect()
+        })
+        .collect();
+    let rows: Vec<(&Observation, &[Observation])> = agents
+        .iter()
+        .zip(&peers)
+        .map(|(&n, p)| (&obs[n], p.as_slice()))
+        .collect();
+    let values = critic
+        .forward(&CriticBatch::new(&rows))
+        .value
+        .iter()
+        .map(|&v| norm.denormalise(f64::from(v)) as f32)
+        .collect();
+    (peers, values)
+}
+
+/// Runs one whole episode of `env` with seed `seed`, sampling from the learner's actors with
+/// noise from `rng`, each agent's noise held for `noise_hold_steps`.
+pub fn run_episode(env: &mut Env, seed: u64, learner: &Learner, rng: &mut Rng) -> EpisodeRollout {
+    let (actors, actor_of, critic, norm) = (
+        &learner.actors,
+        learner.actor_of,
+        &learner.critic,
+        &learner.norm,
+    );
     let cavs = env.cavs();
+    let hold = learner.cfg.noise_hold_steps.max(1);
     let mut open: Vec<Vec<Transition>> = vec![Vec::new(); cavs];
     let mut done_trajs: Vec<Vec<Transition>> = Vec::new();
+    let mut noise = vec![[0.0f64; 2]; cavs];
+    let mut since = vec![0usize; cavs];
     let mut step = env.reset(seed).clone();
     let mut total = 0.0f64;
     let mut steps = 0usize;
@@ -1035,23 +1096,7 @@ pub fn run_episode(
         let mut actions = vec![[0.0f32; 2]; cavs];
         let mut fresh: Vec<(usize, Transition)> = Vec::with_capacity(active.len());
         if !active.is_empty() {
-            // Values of every active agent in one batch.
-            let peers: Vec<Vec<Observation>> = active
-                .iter()
-                .map(|&n| {
-                    active
-                        .iter()
-                        .filter(|&&m| m != n)
-                        .map(|&m| step.obs[m])
-                        .collect()
-                })
-                .collect();
-            let rows: Vec<(&Observation, &[Observation])> = active
-                .iter()
-                .zip(&peers)
-                .map(|(&n, p)| (&step.obs[n], p.as_slice()))
-                .collect();
-            let values = critic.forward(&CriticBatch::new(&rows)).value;
+            let (peers, values) = values_of(critic, norm, &step.obs, &active);
             for (k, &n) in active.iter().enumerate() {
                 let o = step.obs[n];
                 let role = role_of(&o);
@@ -1059,9 +1104,13 @@ pub fn run_episode(
                 let pass = actor.forward(&ObsBatch::new(std::iter::once(&o)));
                 let mean = [pass.mean[[0, 0]], pass.mean[[0, 1]]];
                 let ls = actor.log_std();
+                if since[n].is_multiple_of(hold) {
+                    noise[n] = [rng.normal(), rng.normal()];
+                }
+                since[n] += 1;
                 let u = [
-                    mean[0] + (f64::from(ls[0]).exp() * rng.normal()) as f32,
-                    mean[1] + (f64::from(ls[1]).exp() * rng.normal()) as f32,
+                    mean[0] + (f64::from(ls[0]).exp() * noise[n][0]) as f32,
+                    mean[1] + (f64::from(ls[1]).exp() * noise[n][1]) as f32,
                 ];
                 actions[n] = to_limits([u[0].tanh(), u[1].tanh()]);
                 fresh.push((
@@ -1072,20 +1121,39 @@ pub fn run_episode(
                         role,
                         u,
                         logp: log_prob(u, mean, ls),
-                        value: norm.denormalise(f64::from(values[k])) as f32,
+                        value: values[k],
                         reward: 0.0,
                         terminal: false,
+                        bootstrap: 0.0,
                     },
                 ));
             }
         }
         step = env.step(&actions).clone();
         steps += 1;
+        // Agents whose trajectory the episode's end cuts off (an end they did not cause) get
+        // the value of where they are.
+        let cut: Vec<usize> = if step.done {
+            fresh
+                .iter()
+                .map(|(n, _)| *n)
+                .filter(|&n| {
+                    let i = step.info.cav.get(n).copied().unwrap_or_default();
+                    step.active[n] && !(i.collided || i.off_road || i.timed_out)
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let (_, cut_values) = values_of(critic, norm, &step.obs, &cut);
         for (n, mut t) in fresh {
             t.reward = step.rewards[n];
             total += f64::from(t.reward);
-            t.terminal = step.done || !step.active[n];
-            let end = t.terminal;
+            let end = step.done || !step.active[n];
+            match cut.iter().position(|&m| m == n) {
+                Some(k) => t.bootstrap = cut_values[k],
+                None => t.terminal = end,
+            }
             open[n].push(t);
             if end {
                 done_trajs.push(std::mem::take(&mut open[n]));
@@ -1124,8 +1192,12 @@ pub struct UpdateStats {
     pub transitions: usize,
     /// The actors' surrogate loss (negated clipped surrogate, weighted).
     pub actor_loss: f64,
-    /// The critic's loss (half squared error of the normalised value, weighted).
+    /// The critic's loss: half the squared error of the normalised value, unweighted, over the
+    /// minibatches as the critic meets them.
     pub critic_loss: f64,
+    /// Explained variance of the returns by the values the rollout was collected with,
+    /// `1 − Var(G − V) / Var(G)` (1: perfect, 0: no better than the mean).
+    pub explained_variance: f64,
     /// Entropy of the action distribution (mean over actors).
     pub entropy: f64,
     /// Approximate KL divergence from the rollout's policy (`(ρ − 1) − log ρ`).
@@ -1210,15 +1282,7 @@ impl Learner {
             flush_denormals();
             let e = first + k;
             let mut rng = Rng::new(sub_seed(self.seed, 0x6e6f_6973_0000_0000 + e as u64));
-            run_episode(
-                env,
-                episode_seed(self.seed, e),
-                &self.actors,
-                self.actor_of,
-                &self.critic,
-                &self.norm,
-                &mut rng,
-            )
+            run_episode(env, episode_seed(self.seed, e), self, &mut rng)
         };
         if self.cfg.threads < 2 || envs.len() < 2 {
             return envs
@@ -1291,13 +1355,26 @@ impl Learner {
                 let rw: Vec<f64> = tr.iter().map(|t| f64::from(t.reward)).collect();
                 let v: Vec<f64> = tr.iter().map(|t| f64::from(t.value)).collect();
                 let d: Vec<bool> = tr.iter().map(|t| t.terminal).collect();
-                let (a, g) = gae(&rw, &v, &d, 0.0, cfg.gamma, cfg.gae_lambda);
+                let last = tr.last().map_or(0.0, |t| f64::from(t.bootstrap));
+                let (a, g) = gae(&rw, &v, &d, last, cfg.gamma, cfg.gae_lambda);
                 adv[at..at + a.len()].copy_from_slice(&a);
                 ret[at..at + g.len()].copy_from_slice(&g);
                 at += a.len();
             }
         }
         debug_assert_eq!(at, n, "trajectories cover the transitions in order");
+        let var = |x: &mut dyn Iterator<Item = f64>| {
+            let v: Vec<f64> = x.collect();
+            let m = v.iter().sum::<f64>() / v.len() as f64;
+            v.iter().map(|a| (a - m).powi(2)).sum::<f64>() / v.len() as f64
+        };
+        let var_g = var(&mut ret.iter().copied());
+        let var_e = var(&mut ret.iter().zip(&buf).map(|(g, t)| g - f64::from(t.value)));
+        let explained_variance = if var_g > 0.0 {
+            1.0 - var_e / var_g
+        } else {
+            0.0
+        };
         self.norm.update(&ret);
         let target: Vec<f32> = ret.iter().map(|&g| self.norm.normalise(g) as f32).collect();
         let mean = adv.iter().sum::<f64>() / n as f64;
@@ -1316,10 +1393,20 @@ impl Learner {
             self.seed,
             0x7570_6474_0000_0000 + self.updates as u64,
         ));
+        let keep = if cfg.lr_decay {
+            1.0 - progress.clamp(0.0, 1.0)
+        } else {
+            1.0
+        };
+        self.critic_opt.lr = (cfg.critic_lr * keep) as f32;
+        for o in &mut self.actor_opt {
+            o.lr = (cfg.actor_lr * keep) as f32;
+        }
         let train_actors = self.updates >= cfg.critic_warmup_updates;
         let per_epoch = n.div_ceil(cfg.minibatch);
         let mut acc = UpdateStats {
             transitions: n,
+            explained_variance,
             actors_trained: train_actors,
             ..UpdateStats::default()
         };
@@ -1333,7 +1420,11 @@ impl Learner {
             }
             for m in 0..per_epoch {
                 let (idx, w) = if cfg.per {
-                    per.sample(cfg.minibatch.min(n), beta, &mut rng)
+                    // Rescaled to mean 1, so the loss — and the entropy bonus's share of it —
+                    // has the scale it has with uniform minibatches.
+                    let (idx, w) = per.sample(cfg.minibatch.min(n), beta, &mut rng);
+                    let mean = w.iter().sum::<f64>() / w.len() as f64;
+                    (idx, w.iter().map(|x| x / mean).collect())
                 } else {
                     let chunk = order[m * cfg.minibatch..((m + 1) * cfg.minibatch).min(n)].to_vec();
                     let k = chunk.len();
@@ -1406,7 +1497,7 @@ impl Learner {
                 .map(|((&i, &wi), &v)| {
                     let e = f64::from(v) - f64::from(target[i]);
                     td.push(e);
-                    loss += 0.5 * wi * e * e / k;
+                    loss += 0.5 * e * e / k; // logged unweighted
                     (wi * e / k) as f32
                 })
                 .collect();
@@ -1882,6 +1973,7 @@ mod bandit {
                         value: learner.norm.denormalise(f64::from(value)) as f32,
                         reward: -(a[0] - 0.5).powi(2) - (a[1] + 0.3).powi(2),
                         terminal: true,
+                        bootstrap: 0.0,
                     }
                 })
                 .collect();

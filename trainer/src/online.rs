@@ -78,7 +78,7 @@ pub struct OnlineRow {
 
 /// The CSV header of [`OnlineRow::csv`].
 pub const ONLINE_COLUMNS: &str = "update,episodes,map,cavs,batch_episodes,reward,success_rate,\
-collisions,off_road,timeouts,transitions,actor_loss,critic_loss,entropy,approx_kl,clip_frac,std,\
+collisions,off_road,timeouts,transitions,actor_loss,critic_loss,explained_variance,entropy,approx_kl,clip_frac,std,\
 actors_trained,eval_success_rate,eval_reward,rollout_s,update_s";
 
 impl OnlineRow {
@@ -86,7 +86,7 @@ impl OnlineRow {
     pub fn csv(&self) -> String {
         let s = &self.stats;
         format!(
-            "{},{},\"{}\",{},{},{:.6},{:.4},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.4},{:.5},{},{},{},{:.3},{:.3}",
+            "{},{},\"{}\",{},{},{:.6},{:.4},{},{},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.4},{:.5},{},{},{},{:.3},{:.3}",
             self.update,
             self.episodes,
             self.map.replace('"', "'"),
@@ -100,6 +100,7 @@ impl OnlineRow {
             s.transitions,
             s.actor_loss,
             s.critic_loss,
+            s.explained_variance,
             s.entropy,
             s.approx_kl,
             s.clip_frac,
@@ -189,10 +190,12 @@ pub fn run(
         let (reward, success_rate, [collisions, off_road, timeouts]) = outcomes(&rollouts);
         let (eval_success_rate, eval_reward) =
             if m.eval_every > 0 && (update.is_multiple_of(m.eval_every) || done >= m.episodes) {
-                if !evals.contains_key(&cavs) {
-                    evals.insert(cavs, Env::new(&setups[0], cavs).map_err(OnlineError::from)?);
-                }
-                let env = evals.get_mut(&cavs).expect("just inserted");
+                let env = match evals.entry(cavs) {
+                    std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+                    std::collections::btree_map::Entry::Vacant(e) => {
+                        e.insert(Env::new(&setups[0], cavs).map_err(OnlineError::from)?)
+                    }
+                };
                 let seeds: Vec<u64> = (1..=m.eval_episodes as u64).collect();
                 let r = learner.evaluate(env, &seeds);
                 let n = r.len().max(1) as f64;

@@ -290,36 +290,13 @@ fn dataset(a: &DatasetArgs) -> anyhow::Result<()> {
     }
     let setup = setup(&a.common)?;
     let duration = a.minutes * 60.0;
-    let sched = hil_sim::scenario::background(
-        &setup.map,
-        &setup.cfg,
-        duration,
-        episode::sub_seed(a.seed, 1),
-    );
-    let mut world = hil_sim::world::World::new(
-        std::sync::Arc::clone(&setup.map),
-        std::sync::Arc::clone(&setup.info),
-        setup.cfg.clone(),
-        episode::sub_seed(a.seed, 4),
-    );
-    world.load_schedule(sched);
-    world.record();
-    while world.t < duration {
-        world.step(&[]);
-    }
-    if let Some(c) = world.collision {
+    let (rec, collision) = hil_sim::dataset::record_traffic(&setup, duration, a.seed);
+    if let Some(c) = collision {
         eprintln!(
             "note: road users {} and {} collided at t = {:.1} s; the recording keeps them as driven",
             c.a, c.b, c.t
         );
     }
-    let rec = hil_sim::record::Recording {
-        map: setup.map.name.clone(),
-        dt: setup.cfg.dt,
-        speed_limit: setup.map.speed_limit,
-        tracks: world.take_tracks(),
-        collision: None,
-    };
     let paths =
         hil_sim::dataset::write_recording(&a.out, a.recording_id, &rec, &Default::default())?;
     eprintln!(
@@ -538,6 +515,29 @@ fn demo_weights() -> anyhow::Result<(PathBuf, bool)> {
     Ok((dir, false))
 }
 
+/// One line from a shipped policy's provenance: how it was made and how it measured.
+fn provenance_line(path: &std::path::Path) -> Option<String> {
+    let p: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
+    let rates: Vec<String> = p["eval"]["by_cavs"]
+        .as_array()?
+        .iter()
+        .map(|e| {
+            format!(
+                "{} CAV {:.1} % of {}",
+                e["cavs"],
+                100.0 * e["failure_rate"].as_f64().unwrap_or(f64::NAN),
+                e["episodes"]
+            )
+        })
+        .collect();
+    Some(format!(
+        "made by `{}` at commit {}; measured failure rate (deployed path, safety filter on): {}",
+        p["command"].as_str()?,
+        p["commit"].as_str()?.get(..10)?,
+        rates.join(", ")
+    ))
+}
+
 /// The rsu binary for the demo; under `cargo run`, builds it first (same profile).
 fn demo_rsu() -> anyhow::Result<PathBuf> {
     if let Some(cargo) = std::env::var_os("CARGO") {
@@ -563,6 +563,9 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
     let (weights, trained) = demo_weights()?;
     if trained {
         eprintln!("demo: shipped policy {}", weights.display());
+        if let Some(line) = provenance_line(&weights.join("provenance.json")) {
+            eprintln!("demo: {line}");
+        }
     } else {
         eprintln!(
             "demo: note: weights/default/ has no trained policy yet (issue 6); using seeded random \

@@ -11,6 +11,11 @@
 //!   `trainer::mappo`) from the offline actors in `--init`. Writes `left/straight/right.rsuw`,
 //!   `online.csv` (one row per update), `online.svg` (reward and success rate over episodes,
 //!   losses), `config.json`, `summary.json` and `checkpoints/ep_NNNNN/` (valid weight files).
+//! - `rsu-train all --out DIR [--config FILE] [--seed S]`: the whole pipeline from nothing with
+//!   one seed — synthetic recordings (`DIR/data`), offline (`DIR/offline`), online
+//!   (`DIR/online`), and `DIR/policy/` with the three weight files and `provenance.json`
+//!   (command, seed, commit, configuration, times, and an evaluation on the deployed code path
+//!   at 1, 2 and 3 CAVs).
 //! - `rsu-train eval --weights DIR --map M --cavs N --episodes E --seed S [--no-safety]
 //!   [--threads T] [--config FILE] [--json]`: the policy on the deployed code path (the
 //!   runtime in-process drives seeded hil_sim episodes; see `trainer::eval`), one summary object
@@ -46,6 +51,8 @@ enum Cmd {
     Eval(EvalArgs),
     /// Online stage: MAPPO in hil_sim from the offline actors.
     Online(OnlineArgs),
+    /// The whole pipeline from nothing: synthetic recordings, offline, online, export.
+    All(AllArgs),
 }
 
 #[derive(clap::Args)]
@@ -123,12 +130,25 @@ fn read_config(path: Option<&Path>) -> anyhow::Result<OfflineConfig> {
             serde_json::from_str(&text).with_context(|| format!("config {}", p.display()))?
         }
     };
+    validate_offline(&cfg)?;
+    Ok(cfg)
+}
+
+fn validate_offline(cfg: &OfflineConfig) -> anyhow::Result<()> {
     cfg.cql.validate()?;
     cfg.data.validate()?;
     cfg.reward
         .validate()
         .map_err(|e| anyhow::anyhow!("config: {e}"))?;
-    Ok(cfg)
+    Ok(())
+}
+
+fn validate_online(cfg: &OnlineConfig) -> anyhow::Result<()> {
+    cfg.mappo.validate()?;
+    cfg.sim
+        .validate()
+        .map_err(|e| anyhow::anyhow!("config: sim: {e}"))?;
+    Ok(())
 }
 
 /// Progress on stderr: a redrawn bar on a terminal, a line every 10 % otherwise.
@@ -226,7 +246,7 @@ fn write_outputs(out: &Path, logs: &[(Role, Vec<LogRow>)]) -> anyhow::Result<()>
     Ok(())
 }
 
-fn run_offline(a: &OfflineArgs) -> anyhow::Result<()> {
+fn run_offline(a: &OfflineArgs) -> anyhow::Result<serde_json::Value> {
     let started = Instant::now();
     let mut cfg = read_config(a.config.as_deref())?;
     if let Some(s) = a.steps {
@@ -354,9 +374,8 @@ fn run_offline(a: &OfflineArgs) -> anyhow::Result<()> {
         seconds_total: offline::seconds_since(started),
     };
     let json = serde_json::to_string_pretty(&summary)?;
-    std::fs::write(a.out.join("summary.json"), json.clone() + "\n")?;
-    println!("{json}");
-    Ok(())
+    std::fs::write(a.out.join("summary.json"), json + "\n")?;
+    Ok(serde_json::to_value(&summary)?)
 }
 
 #[derive(clap::Args)]
@@ -459,10 +478,7 @@ fn read_online_config(a: &OnlineArgs) -> anyhow::Result<OnlineConfig> {
     }
     cfg.mappo.attention &= !a.no_attention;
     cfg.mappo.shared_actor |= a.shared_actor;
-    cfg.mappo.validate()?;
-    cfg.sim
-        .validate()
-        .map_err(|e| anyhow::anyhow!("config: sim: {e}"))?;
+    validate_online(&cfg)?;
     Ok(cfg)
 }
 
@@ -579,7 +595,7 @@ fn write_online_log(out: &Path, rows: &[OnlineRow]) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn run_online(a: &OnlineArgs) -> anyhow::Result<()> {
+fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
     let started = Instant::now();
     let cfg = read_online_config(a)?;
     let init = match (&a.init, a.no_pretrain) {
@@ -661,20 +677,216 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<()> {
         "seconds_total": offline::seconds_since(started),
     });
     let json = serde_json::to_string_pretty(&summary)?;
-    std::fs::write(a.out.join("summary.json"), json.clone() + "\n")?;
-    println!("{json}");
-    Ok(())
+    std::fs::write(a.out.join("summary.json"), json + "\n")?;
+    Ok(summary)
+}
+
+#[derive(clap::Args)]
+struct AllArgs {
+    /// Output directory: data/, offline/, online/ and policy/ (the three weight files and
+    /// provenance.json) are made in it.
+    #[arg(long)]
+    out: PathBuf,
+    /// JSON file overriding fields of the pipeline's configuration: {"recordings", "minutes",
+    /// "map", "offline": {...}, "online": {...}, "eval_episodes"}.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The one seed of the whole pipeline.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+/// The whole pipeline's configuration (`rsu-train all`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct AllConfig {
+    /// Synthetic recordings to make.
+    recordings: u32,
+    /// Minutes of traffic in each.
+    minutes: f64,
+    /// The junction of the recordings and of the evaluation.
+    map: String,
+    /// The offline stage.
+    offline: OfflineConfig,
+    /// The online stage.
+    online: OnlineConfig,
+    /// Evaluation episodes per CAV count (1, 2, 3) on the deployed code path.
+    eval_episodes: u64,
+}
+
+impl Default for AllConfig {
+    fn default() -> Self {
+        AllConfig {
+            recordings: 3,
+            minutes: 10.0,
+            map: "cross4".into(),
+            offline: OfflineConfig::default(),
+            online: OnlineConfig::default(),
+            eval_episodes: 1000,
+        }
+    }
+}
+
+/// The commit of the working directory, if git can tell, and whether tracked files differ
+/// from it (`None`: unknown).
+fn commit() -> (String, Option<bool>) {
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .and_then(|o| String::from_utf8(o.stdout).ok())
+    };
+    let head = git(&["rev-parse", "HEAD"]).map_or_else(|| "unknown".into(), |s| s.trim().into());
+    let dirty =
+        git(&["status", "--porcelain", "--untracked-files=no"]).map(|s| !s.trim().is_empty());
+    (head, dirty)
+}
+
+fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
+    let started = Instant::now();
+    let cfg: AllConfig = match &a.config {
+        None => AllConfig::default(),
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read config {}", p.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("config {}", p.display()))?
+        }
+    };
+    if !(1..=99).contains(&cfg.recordings) {
+        anyhow::bail!("config field `recordings`: must be 1 to 99");
+    }
+    if !(cfg.minutes.is_finite() && cfg.minutes > 0.0 && cfg.minutes <= 600.0) {
+        anyhow::bail!("config field `minutes`: more than 0, at most 600");
+    }
+    if cfg.eval_episodes == 0 {
+        anyhow::bail!("config field `eval_episodes`: must be at least 1");
+    }
+    // Every stage's configuration is checked before the first stage runs.
+    validate_offline(&cfg.offline)?;
+    validate_online(&cfg.online)?;
+    trainer::online::load_maps(&cfg.online)?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    let stage_config = |name: &str, v: serde_json::Value| -> anyhow::Result<PathBuf> {
+        let p = a.out.join(format!("{name}.config.json"));
+        std::fs::write(&p, serde_json::to_string_pretty(&v)? + "\n")?;
+        Ok(p)
+    };
+    // 1. Synthetic recordings (what `hil-sim dataset` writes).
+    let data = a.out.join("data");
+    let map = hil_sim::map::load(&cfg.map).with_context(|| format!("map {}", cfg.map))?;
+    let setup = hil_sim::episode::Setup::new(map, hil_sim::config::SimConfig::default());
+    for i in 1..=cfg.recordings {
+        eprintln!(
+            "all: recording {i} of {} ({} min)",
+            cfg.recordings, cfg.minutes
+        );
+        let seed = hil_sim::episode::sub_seed(a.seed, 0x5245_4300 + u64::from(i));
+        let (rec, _) = hil_sim::dataset::record_traffic(&setup, cfg.minutes * 60.0, seed);
+        hil_sim::dataset::write_recording(&data, i, &rec, &Default::default())?;
+    }
+    let t_data = offline::seconds_since(started);
+    // 2. Offline.
+    let offline_dir = a.out.join("offline");
+    let offline = run_offline(&OfflineArgs {
+        data: data.clone(),
+        out: offline_dir.clone(),
+        config: Some(stage_config(
+            "offline",
+            serde_json::to_value(&cfg.offline)?,
+        )?),
+        steps: None,
+        seed: a.seed,
+        map: cfg.map.clone(),
+    })?;
+    // 3. Online, from the offline actors.
+    let online_dir = a.out.join("online");
+    let online = run_online(&OnlineArgs {
+        init: Some(offline_dir),
+        out: online_dir.clone(),
+        config: Some(stage_config("online", serde_json::to_value(&cfg.online)?)?),
+        episodes: None,
+        seed: a.seed,
+        no_pretrain: false,
+        no_attention: false,
+        shared_actor: false,
+    })?;
+    // 4. Export: the policy and its provenance, evaluated on the deployed code path.
+    let policy = a.out.join("policy");
+    std::fs::create_dir_all(&policy)?;
+    for r in [Role::Left, Role::Straight, Role::Right] {
+        let f = format!("{}.rsuw", r.name());
+        std::fs::copy(online_dir.join(&f), policy.join(&f))
+            .with_context(|| format!("cannot copy {f}"))?;
+    }
+    let train_s = offline::seconds_since(started);
+    let mut evals = Vec::new();
+    for cavs in 1..=3 {
+        let opts = trainer::eval::EvalOptions {
+            map: cfg.map.clone(),
+            cavs,
+            episodes: cfg.eval_episodes,
+            seed: 1,
+            ..trainer::eval::EvalOptions::new(policy.clone())
+        };
+        let s = trainer::eval::evaluate(&opts)?;
+        evals.push(serde_json::json!({
+            "cavs": cavs,
+            "episodes": s["episodes"],
+            "failure_rate": s["failure_rate"],
+            "failure_rate_ci95": s["failure_rate_ci95"],
+            "collisions": s["collisions"],
+            "off_road": s["off_road"],
+            "timeouts": s["timeouts"],
+            "mean_travel_time_s": s["mean_travel_time_s"],
+        }));
+    }
+    let commit = commit();
+    let provenance = serde_json::json!({
+        "command": format!("rsu-train all --out {} --seed {}{}", a.out.display(), a.seed,
+            a.config.as_ref().map_or(String::new(), |p| format!(" --config {}", p.display()))),
+        "seed": a.seed,
+        "commit": commit.0,
+        "tracked_files_changed": commit.1,
+        "config": cfg,
+        "recordings": cfg.recordings,
+        "recorded_minutes": f64::from(cfg.recordings) * cfg.minutes,
+        "seconds_data": t_data,
+        "seconds_training_total": train_s,
+        "offline": offline,
+        "online": online,
+        "eval": {"map": cfg.map, "seed": 1, "safety_filter": true, "by_cavs": evals},
+        "seconds_total": offline::seconds_since(started),
+    });
+    std::fs::write(
+        policy.join("provenance.json"),
+        serde_json::to_string_pretty(&provenance)? + "\n",
+    )?;
+    Ok(provenance)
 }
 
 fn main() {
     let cli = Cli::parse();
     let result = match &cli.cmd {
-        Cmd::Offline(a) => run_offline(a),
-        Cmd::Eval(a) => run_eval(a),
-        Cmd::Online(a) => run_online(a),
+        Cmd::Offline(a) => run_offline(a).map(Some),
+        Cmd::Eval(a) => run_eval(a).map(|()| None),
+        Cmd::Online(a) => run_online(a).map(Some),
+        Cmd::All(a) => run_all(a).map(Some),
     };
-    if let Err(e) = result {
-        eprintln!("error: {e:#}");
-        std::process::exit(2);
+    match result {
+        Ok(Some(summary)) => match serde_json::to_string_pretty(&summary) {
+            Ok(json) => println!("{json}"),
+            Err(e) => {
+                eprintln!("error: {e}");
+                std::process::exit(2);
+            }
+        },
+        Ok(None) => {}
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::exit(2);
+        }
     }
 }
