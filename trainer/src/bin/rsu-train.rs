@@ -746,6 +746,8 @@ fn commit() -> (String, Option<bool>) {
 
 fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
     let started = Instant::now();
+    // Taken before anything runs, so an edit during the run cannot mislabel it.
+    let commit = commit();
     let cfg: AllConfig = match &a.config {
         None => AllConfig::default(),
         Some(p) => {
@@ -843,7 +845,6 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
             "mean_travel_time_s": s["mean_travel_time_s"],
         }));
     }
-    let commit = commit();
     let provenance = serde_json::json!({
         "command": format!("rsu-train all --out {} --seed {}{}", a.out.display(), a.seed,
             a.config.as_ref().map_or(String::new(), |p| format!(" --config {}", p.display()))),
