@@ -30,19 +30,23 @@
 //! **Rollouts**: every update runs `envs` whole episodes (one per in-process hil_sim
 //! environment, through its RL interface, so observations come from `runtime::obs`), split over
 //! `threads` threads; each environment's sampling noise comes from its own seeded stream, so the
-//! result does not depend on the thread count. A CAV's trajectory runs from the step it is on
-//! the map to the step it leaves the junction (terminal, with the task reward) or the episode
-//! ends (collision, off-road, timeout: terminal, with their penalties). Since episodes are whole,
-//! no trajectory is cut and none needs a bootstrap value.
+//! result does not depend on the thread count. A CAV's trajectory runs from the step the RSU
+//! first sees it to the step it leaves the junction (absorbing, with the task reward), or to
+//! its own crash, leaving the road or running out of time (absorbing, with the penalty). An
+//! episode end it did not cause — another road user's crash, another CAV's failure, the
+//! scenario's horizon — cuts its trajectory off, and GAE bootstraps from the critic's value of
+//! where it was ([`Transition::bootstrap`]). Exploration noise is fresh every step, or held for
+//! `noise_hold_steps`.
 //!
 //! **Update**: GAE(λ) advantages and returns per trajectory ([`gae`]), advantages normalised over
-//! the rollout; then `epochs` passes, each of `⌈B / minibatch⌉` minibatches drawn by
-//! prioritized replay ([`Prioritized`]: `P(i) ∝ (|δ_i| + ε)^α` with `δ_i` the return's error
-//! under the current critic, importance weights `(1/(B·P(i)))^β / max`, `β` annealed from
-//! `per_beta0` to 1 over the run; priorities refreshed from each minibatch) or by uniform
-//! shuffling with `per: false`. Losses: the clipped surrogate with entropy bonus for the actors
-//! ([`ppo_surrogate`]), squared error of the normalised value for the critic, both weighted by
-//! the importance weights; each network's gradient clipped to `max_grad_norm`; Adam. The first
+//! the rollout; then `epochs` passes, each of `⌈B / minibatch⌉` minibatches, shuffled uniformly
+//! (the default) or drawn by prioritized replay with `per: true` ([`Prioritized`]: `P(i) ∝
+//! (|δ_i| + ε)^α` with `δ_i` the return's error under the current critic, importance weights
+//! `(1/(B·P(i)))^β`, `β` annealed from `per_beta0` to 1 over the run, rescaled to mean 1 in each
+//! minibatch; priorities refreshed from each minibatch). Losses: the clipped surrogate with
+//! entropy bonus for the actors ([`ppo_surrogate`]), squared error of the normalised value for
+//! the critic, both weighted by the importance weights; each network's gradient clipped to
+//! `max_grad_norm`; Adam, optionally with linear learning-rate decay. The first
 //! `critic_warmup_updates` updates train only the critic, so a fresh critic does not drag a
 //! pre-trained actor around.
 //!
