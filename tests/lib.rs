@@ -50,27 +50,16 @@ pub fn prefix(name: &str) -> String {
 /// Writes seeded random policies into `dir`.
 pub fn random_policies(dir: &Path) {
     let arch = runtime::policy::Architecture::default();
-    for role in Role::ALL {
-        let f = runtime::policy::random_weights(role, 1, &arch);
-        std::fs::write(
-            dir.join(format!("{}.rsuw", role.name())),
-            f.to_bytes().unwrap(),
-        )
-        .unwrap();
-    }
+    let files = Role::ALL.map(|role| runtime::policy::random_weights(role, 1, &arch));
+    runtime::policy::write_dir(dir, &files).unwrap();
 }
 
 /// Writes policies that always command `accel` with the steering held.
 pub fn constant_policies(dir: &Path, accel: f32) {
     let arch = runtime::policy::Architecture::default();
-    for role in Role::ALL {
-        let f = runtime::policy::constant_weights(role, &arch, accel, 0.0).unwrap();
-        std::fs::write(
-            dir.join(format!("{}.rsuw", role.name())),
-            f.to_bytes().unwrap(),
-        )
-        .unwrap();
-    }
+    let files =
+        Role::ALL.map(|role| runtime::policy::constant_weights(role, &arch, accel, 0.0).unwrap());
+    runtime::policy::write_dir(dir, &files).unwrap();
 }
 
 /// Runs a command to its end; panics with its stderr if it fails. Returns stdout.

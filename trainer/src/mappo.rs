@@ -62,9 +62,7 @@ use serde::{Deserialize, Serialize};
 
 use hil_sim::env::Env;
 use hil_sim::episode::{sub_seed, Outcome};
-use runtime::obs::{
-    Observation, EGO_DIM, K_VEH, N_TOKENS, OBS_DIM, PED_AT, PED_DIM, P_PED, VEH_AT, VEH_DIM,
-};
+use runtime::obs::{Observation, EGO_DIM, K_VEH, N_TOKENS, OBS_DIM, PED_DIM, P_PED, VEH_DIM};
 use runtime::policy::Architecture;
 use runtime::rng::Rng;
 use runtime::wire::MAX_CAVS;
@@ -370,39 +368,24 @@ impl ObsBatch {
             ped: Array2::zeros((n * P_PED, PED_DIM)),
             mask: Array2::from_elem((n, N_TOKENS), false),
         };
+        fn put(mut row: ndarray::ArrayViewMut1<'_, f32>, src: &[f32]) {
+            row.iter_mut().zip(src).for_each(|(d, &s)| *d = s);
+        }
         for (i, o) in obs.enumerate() {
-            b.flat
-                .row_mut(i)
-                .iter_mut()
-                .zip(o.values.iter())
-                .for_each(|(d, &s)| *d = s);
             let t = o.tokens();
-            b.ego
-                .row_mut(i)
-                .iter_mut()
-                .zip(t.ego.iter())
-                .for_each(|(d, &s)| *d = s);
-            for k in 0..K_VEH {
-                let row = &o.values[VEH_AT + k * VEH_DIM..][..VEH_DIM];
-                b.veh
-                    .row_mut(i * K_VEH + k)
-                    .iter_mut()
-                    .zip(row)
-                    .for_each(|(d, &s)| *d = s);
+            put(b.flat.row_mut(i), &o.values);
+            put(b.ego.row_mut(i), &t.ego);
+            for (k, v) in t.veh.iter().enumerate() {
+                put(b.veh.row_mut(i * K_VEH + k), v);
             }
-            for p in 0..P_PED {
-                let row = &o.values[PED_AT + p * PED_DIM..][..PED_DIM];
-                b.ped
-                    .row_mut(i * P_PED + p)
-                    .iter_mut()
-                    .zip(row)
-                    .for_each(|(d, &s)| *d = s);
+            for (k, p) in t.ped.iter().enumerate() {
+                put(b.ped.row_mut(i * P_PED + k), p);
             }
             b.mask
                 .row_mut(i)
                 .iter_mut()
-                .zip(t.mask.iter())
-                .for_each(|(d, &s)| *d = s);
+                .zip(t.mask)
+                .for_each(|(d, s)| *d = s);
         }
         b
     }

@@ -155,13 +155,28 @@ pub fn run(
     cfg: &OnlineConfig,
     init: Option<&[WeightFile; 3]>,
     seed: u64,
+    on_update: impl FnMut(&Learner, &OnlineRow) -> anyhow::Result<()>,
+) -> anyhow::Result<Learner> {
+    let (setups, _) = load_maps(cfg)?;
+    run_on(cfg, &setups, init, seed, on_update)
+}
+
+/// [`run`] on maps already loaded by [`load_maps`] from the same configuration (for a caller
+/// that reports their warnings first).
+pub fn run_on(
+    cfg: &OnlineConfig,
+    setups: &[Setup],
+    init: Option<&[WeightFile; 3]>,
+    seed: u64,
     mut on_update: impl FnMut(&Learner, &OnlineRow) -> anyhow::Result<()>,
 ) -> anyhow::Result<Learner> {
     cfg.mappo.validate().map_err(OnlineError::from)?;
     cfg.sim
         .validate()
         .map_err(|e| OnlineError::Sim(e.to_string()))?;
-    let (setups, _) = load_maps(cfg)?;
+    if setups.is_empty() {
+        return Err(OnlineError::NoMap("no maps given".into()).into());
+    }
     let m = &cfg.mappo;
     let mut learner = Learner::new(m.clone(), init, seed);
     let mut pools: BTreeMap<(usize, usize), Vec<Env>> = BTreeMap::new();

@@ -18,14 +18,8 @@ mod common;
 fn random_weights(name: &str) -> PathBuf {
     let dir = common::scratch(name);
     let arch = Architecture::default();
-    for role in Role::ALL {
-        let f = runtime::policy::random_weights(role, 1, &arch);
-        std::fs::write(
-            dir.join(format!("{}.rsuw", role.name())),
-            f.to_bytes().unwrap(),
-        )
-        .unwrap();
-    }
+    let files = Role::ALL.map(|role| runtime::policy::random_weights(role, 1, &arch));
+    runtime::policy::write_dir(&dir, &files).unwrap();
     dir
 }
 
@@ -34,14 +28,9 @@ fn random_weights(name: &str) -> PathBuf {
 fn constant_weights(name: &str, accel: f32) -> PathBuf {
     let dir = common::scratch(name);
     let arch = Architecture::default();
-    for role in Role::ALL {
-        let f = runtime::policy::constant_weights(role, &arch, accel, 0.0).unwrap();
-        std::fs::write(
-            dir.join(format!("{}.rsuw", role.name())),
-            f.to_bytes().unwrap(),
-        )
-        .unwrap();
-    }
+    let files =
+        Role::ALL.map(|role| runtime::policy::constant_weights(role, &arch, accel, 0.0).unwrap());
+    runtime::policy::write_dir(&dir, &files).unwrap();
     dir
 }
 

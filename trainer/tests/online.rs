@@ -225,7 +225,7 @@ fn the_online_command_writes_its_outputs_and_refuses_bad_input() {
             "--config",
             &c_s,
         ],
-        "is trained for role",
+        "left.rsuw: expected a left policy, the file is for right",
     );
     // A corrupted file.
     let broken = dir.join("broken");

@@ -506,12 +506,9 @@ fn demo_weights() -> anyhow::Result<(PathBuf, bool)> {
         return Ok((shipped, true));
     }
     let dir = root.join("target").join("demo-weights");
-    std::fs::create_dir_all(&dir)?;
     let arch = runtime::policy::Architecture::default();
-    for role in weights::Role::ALL {
-        let f = runtime::policy::random_weights(role, 1, &arch);
-        std::fs::write(dir.join(format!("{}.rsuw", role.name())), f.to_bytes()?)?;
-    }
+    let files = weights::Role::ALL.map(|role| runtime::policy::random_weights(role, 1, &arch));
+    runtime::policy::write_dir(&dir, &files)?;
     Ok((dir, false))
 }
 

@@ -99,10 +99,10 @@ impl fmt::Display for LoadError {
 
 impl std::error::Error for LoadError {}
 
-/// Loads `left.rsuw`, `straight.rsuw` and `right.rsuw` from a directory, each validated and
-/// checked to be trained for its role. Set-up only: reads files and allocates.
-pub fn load_dir(dir: &std::path::Path) -> Result<[Policy; 3], LoadError> {
-    let load = |role: Role| -> Result<Policy, LoadError> {
+/// Reads `left.rsuw`, `straight.rsuw` and `right.rsuw` from a directory, each validated and
+/// checked to be trained for its role (the trainer starts from such files). Set-up only.
+pub fn read_dir(dir: &std::path::Path) -> Result<[WeightFile; 3], LoadError> {
+    let read = |role: Role| -> Result<WeightFile, LoadError> {
         let path = dir.join(format!("{}.rsuw", role.name())); // ok: set-up
         let bytes = std::fs::read(&path).map_err(|e| LoadError::Io {
             role,
@@ -119,9 +119,35 @@ pub fn load_dir(dir: &std::path::Path) -> Result<[Policy; 3], LoadError> {
             };
             return Err(LoadError::Policy { role, error });
         }
-        Policy::new(&file).map_err(|error| LoadError::Policy { role, error })
+        Ok(file)
     };
-    Ok([load(Role::Left)?, load(Role::Straight)?, load(Role::Right)?])
+    Ok([read(Role::Left)?, read(Role::Straight)?, read(Role::Right)?])
+}
+
+/// Loads the three role policies of a directory ([`read_dir`], then [`Policy::new`]). Set-up
+/// only: reads files and allocates.
+pub fn load_dir(dir: &std::path::Path) -> Result<[Policy; 3], LoadError> {
+    let [l, s, r] = read_dir(dir)?;
+    let make = |f: &WeightFile| {
+        Policy::new(f).map_err(|error| LoadError::Policy {
+            role: f.header.role,
+            error,
+        })
+    };
+    Ok([make(&l)?, make(&s)?, make(&r)?])
+}
+
+/// Writes weight files into `dir` (created if missing) as `ROLE.rsuw`, the layout
+/// [`read_dir`] and [`load_dir`] read.
+pub fn write_dir(dir: &std::path::Path, files: &[WeightFile]) -> std::io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    for f in files {
+        let bytes = f
+            .to_bytes()
+            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()))?;
+        std::fs::write(dir.join(format!("{}.rsuw", f.header.role.name())), bytes)?;
+    }
+    Ok(())
 }
 
 /// One CAV's action (paper eq. 2), within the limits of the weight file.

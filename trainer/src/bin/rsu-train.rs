@@ -482,37 +482,9 @@ fn read_online_config(a: &OnlineArgs) -> anyhow::Result<OnlineConfig> {
     Ok(cfg)
 }
 
-/// The three actors of a directory, each checked to be a valid file for its role.
-fn read_actors(dir: &Path) -> anyhow::Result<[weights::WeightFile; 3]> {
-    let read = |role: Role| -> anyhow::Result<weights::WeightFile> {
-        let p = dir.join(format!("{}.rsuw", role.name()));
-        let bytes =
-            std::fs::read(&p).with_context(|| format!("--init: cannot read {}", p.display()))?;
-        let file = runtime::policy::parse_weights(&bytes)
-            .map_err(|e| anyhow::anyhow!("--init: {}: {e}", p.display()))?;
-        if file.header.role != role {
-            anyhow::bail!(
-                "--init: {} is trained for role {}, not {}",
-                p.display(),
-                file.header.role.name(),
-                role.name()
-            );
-        }
-        Ok(file)
-    };
-    Ok([read(Role::Left)?, read(Role::Straight)?, read(Role::Right)?])
-}
-
 fn write_policy(dir: &Path, files: &[weights::WeightFile; 3]) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    for f in files {
-        let p = dir.join(format!("{}.rsuw", f.header.role.name()));
-        let bytes = f
-            .to_bytes()
-            .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
-        std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))?;
-    }
-    Ok(())
+    runtime::policy::write_dir(dir, files)
+        .with_context(|| format!("cannot write the policy to {}", dir.display()))
 }
 
 fn write_online_log(out: &Path, rows: &[OnlineRow]) -> anyhow::Result<()> {
@@ -600,12 +572,15 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
     let cfg = read_online_config(a)?;
     let init = match (&a.init, a.no_pretrain) {
         (_, true) => None,
-        (Some(dir), false) => Some(read_actors(dir)?),
+        (Some(dir), false) => Some(
+            runtime::policy::read_dir(dir)
+                .map_err(|e| anyhow::anyhow!("--init {}: {e}", dir.display()))?,
+        ),
         (None, false) => {
             anyhow::bail!("--init DIR (the offline actors) is needed, or --no-pretrain")
         }
     };
-    let (_, warnings) = trainer::online::load_maps(&cfg)?;
+    let (setups, warnings) = trainer::online::load_maps(&cfg)?;
     for w in &warnings {
         eprintln!("warning: {w}");
     }
@@ -619,7 +594,7 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
     let total = cfg.mappo.episodes;
     let every = cfg.mappo.checkpoint_every;
     let mut rows: Vec<OnlineRow> = Vec::new();
-    let learner = trainer::online::run(&cfg, init.as_ref(), a.seed, |learner, row| {
+    let learner = trainer::online::run_on(&cfg, &setups, init.as_ref(), a.seed, |learner, row| {
         rows.push(row.clone());
         let prev = row.episodes - row.batch_episodes;
         if every > 0 && row.episodes / every > prev / every {
