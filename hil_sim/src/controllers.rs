@@ -7,7 +7,12 @@
 //!   intersection module does: on a movement that must yield it waits at the
 //!   stop line while a road user it sees on a movement it yields to would be in a shared conflict
 //!   zone within [`MARGIN_AFTER_S`] / [`MARGIN_BEFORE_S`] of its own passage; a waiting CAV sets
-//!   off only once the way has been clear for [`CLEAR_HOLD_S`]. If its view up those lanes is
+//!   off only once the way has been clear for [`CLEAR_HOLD_S`]. A road user on a movement that
+//!   must yield which is braking hard enough to stop before the zone (its deceleration estimated
+//!   from consecutive frames) counts as waiting. After [`IMPATIENCE_AFTER_S`] of waiting the
+//!   margins shrink to zero over [`IMPATIENCE_RAMP_S`] (accepted gaps shrink with waiting time,
+//!   as drivers' do), so a stream of far-away traffic cannot hold it for ever; the emergency
+//!   check below is never relaxed. If its view up those lanes is
 //!   **occluded** (not visible for `speed limit × RULE_SIGHT_S` upstream of the zone), it
 //!   **creeps** at [`CREEP_SPEED_MPS`] up to the edge of the first conflict zone; if the view is
 //!   still blocked after [`CREEP_WAIT_S`] there, it decides on what it sees. It checks again every
@@ -134,6 +139,12 @@ pub const MARGIN_BEFORE_S: f64 = 0.5;
 pub const INTENT_DECEL: f64 = 3.0;
 /// A waiting CAV sets off only after the way has been clear this long, s.
 pub const CLEAR_HOLD_S: f64 = 0.5;
+/// Impatience: after waiting this long at the stop line or creep limit, a CAV starts accepting
+/// tighter gaps (drivers' accepted gaps shrink with their waiting time), s.
+pub const IMPATIENCE_AFTER_S: f64 = 20.0;
+/// … its margins ([`MARGIN_AFTER_S`], [`MARGIN_BEFORE_S`]) then shrink linearly to zero over
+/// this long, s.
+pub const IMPATIENCE_RAMP_S: f64 = 20.0;
 /// Perceived road users slower than this, before a conflict zone, count as waiting, m/s.
 pub const STOPPED_MPS: f64 = 0.5;
 /// Creeping speed, m/s.
@@ -274,16 +285,61 @@ fn cruise_accel(map: &Map, info: &[MovementInfo], c: &CavInput<'_>) -> f64 {
     a
 }
 
+/// Each perceived road user's longitudinal acceleration, estimated from its speed in
+/// consecutive frames (exponentially smoothed), so that one braking to a stop before a conflict
+/// zone is not predicted to arrive there at its current speed.
+#[derive(Clone, Debug, Default)]
+struct Tracks {
+    /// id → (time, speed, smoothed acceleration).
+    by_id: HashMap<u32, (f64, f64, f64)>,
+}
+
+impl Tracks {
+    fn update(&mut self, t: f64, objects: &[Perceived]) {
+        for o in objects {
+            let v = o.speed();
+            let e = self.by_id.entry(o.id).or_insert((t, v, 0.0));
+            let dt = t - e.0;
+            if dt > 1e-6 && dt < 0.5 {
+                let a = (v - e.1) / dt;
+                e.2 += 0.3 * (a - e.2);
+            } else if dt >= 0.5 {
+                e.2 = 0.0;
+            }
+            if !(0.0..=1e-6).contains(&dt) {
+                e.0 = t;
+                e.1 = v;
+            }
+        }
+    }
+
+    fn accel(&self, id: u32) -> f64 {
+        self.by_id.get(&id).map_or(0.0, |e| e.2)
+    }
+}
+
+/// What differs between the controllers' junction checks.
+#[derive(Clone, Copy, Debug)]
+struct CheckOptions<'a> {
+    /// Check every conflicting movement, not only those the CAV yields to (`aim`).
+    all_conflicts: bool,
+    /// Road users to leave out (`aim`: the CAVs, which hold reservations).
+    skip: &'a [u32],
+    /// The factor on the margins ([`RuleState::margin_scale`]).
+    margin_scale: f64,
+}
+
 /// The junction check shared by `rule`, `rule-bev` and `aim` for one CAV: `(clear, creep_limit)`.
 ///
 /// A collision check on predicted occupation times, as Autoware's intersection module does: for
 /// each conflict zone ahead, the CAV's own window `[t_in, t_out]` (from its state, accelerating
 /// at 2 m/s² up to the curve or speed limit) is compared with the window of every perceived road
-/// user on a movement the CAV yields to (or on any conflicting movement when `all_conflicts`),
+/// user on a movement the CAV yields to (or on any conflicting movement when `opts.all_conflicts`),
 /// predicted at constant speed (one setting off, slower than 3 m/s, accelerating; one standing
-/// before the zone is taken to be waiting, like Autoware's stopped-object threshold). Not clear
-/// if the other arrives less than [`MARGIN_AFTER_S`] after the CAV would leave and leaves less
-/// than [`MARGIN_BEFORE_S`] before it would arrive. Also not clear if any road user, whatever its
+/// before the zone is taken to be waiting, like Autoware's stopped-object threshold, and so is
+/// one on a movement that must yield that is braking to a stop before the zone). Not clear if
+/// the other arrives less than `opts.margin_scale ×` [`MARGIN_AFTER_S`] after the CAV would leave
+/// and leaves less than `opts.margin_scale ×` [`MARGIN_BEFORE_S`] before it would arrive. Also not clear if any road user, whatever its
 /// right of way, is due at a zone ahead within 1.5 s and would need more than 3.5 m/s² to stop
 /// before it (one that is not going to yield). `creep_limit` is the arc length where the first
 /// conflict zone starts (the front bumper stays before it while waiting).
@@ -291,8 +347,8 @@ fn junction_check(
     map: &Map,
     info: &[MovementInfo],
     c: &CavInput<'_>,
-    all_conflicts: bool,
-    skip: &[u32],
+    opts: CheckOptions<'_>,
+    tracks: &Tracks,
     scratch: &mut Vec<(usize, f64)>,
 ) -> (bool, f64) {
     let m = &map.movements[c.movement];
@@ -306,7 +362,7 @@ fn junction_check(
         }
     }
     for obj in c.objects {
-        if skip.contains(&obj.id) || geom::dist(obj.pos, c.k.pos) > 120.0 {
+        if opts.skip.contains(&obj.id) || geom::dist(obj.pos, c.k.pos) > 120.0 {
             continue;
         }
         locate(map, info, obj, scratch);
@@ -325,15 +381,20 @@ fn junction_check(
             }
             let inside = so >= span_o[0];
             let fr = so + obj.length / 2.0;
-            if all_conflicts || m.yields_to.contains(&om) {
+            let acc = tracks.accel(obj.id);
+            let stopping_before = !inside
+                && !map.movements[om].yields_to.is_empty()
+                && acc < -0.5
+                && fr + v * v / (2.0 * -acc) < span_o[0] - 0.5;
+            if opts.all_conflicts || m.yields_to.contains(&om) {
                 let f_in = if inside {
                     0.0
-                } else if v < STOPPED_MPS {
+                } else if v < STOPPED_MPS || stopping_before {
                     f64::INFINITY
                 } else {
                     crate::world::gap_arrival(span_o[0] - so, v, map.speed_limit)
                 };
-                let f_out = if v < STOPPED_MPS {
+                let f_out = if v < STOPPED_MPS || stopping_before {
                     if inside {
                         f64::INFINITY
                     } else {
@@ -350,7 +411,9 @@ fn junction_check(
                 );
                 let t_out =
                     crate::world::travel_time(span_me[1] - c.s, c.k.speed, CAV_IDM.accel, cap);
-                if f_in < t_out + MARGIN_AFTER_S && f_out + MARGIN_BEFORE_S > t_in {
+                if f_in < t_out + opts.margin_scale * MARGIN_AFTER_S
+                    && f_out + opts.margin_scale * MARGIN_BEFORE_S > t_in
+                {
                     clear = false;
                 }
             }
@@ -401,6 +464,21 @@ struct RuleState {
     at_limit_since: Option<f64>,
     clear_since: Option<f64>,
     stopped_at_line: bool,
+    /// When the CAV last came to a stop while waiting to enter (reset when it moves on).
+    waiting_since: Option<f64>,
+}
+
+impl RuleState {
+    /// The factor on the gap margins at time `t`: 1 until [`IMPATIENCE_AFTER_S`] of waiting,
+    /// then down to 0 over [`IMPATIENCE_RAMP_S`].
+    fn margin_scale(&self, t: f64) -> f64 {
+        match self.waiting_since {
+            Some(since) if !self.committed => {
+                (1.0 - (t - since - IMPATIENCE_AFTER_S) / IMPATIENCE_RAMP_S).clamp(0.0, 1.0)
+            }
+            _ => 1.0,
+        }
+    }
 }
 
 /// The rule-based driver (module docs).
@@ -408,6 +486,7 @@ struct RuleState {
 pub struct Rule {
     sensing: Sensing,
     state: HashMap<usize, RuleState>,
+    tracks: Tracks,
     scratch: Vec<(usize, f64)>,
 }
 
@@ -417,6 +496,7 @@ impl Rule {
         Rule {
             sensing,
             state: HashMap::new(),
+            tracks: Tracks::default(),
             scratch: Vec::new(),
         }
     }
@@ -469,6 +549,7 @@ fn rule_accel(
         let at_line = front >= m.s_stop - 0.5;
         if at_line && v < 0.3 {
             st.stopped_at_line = true;
+            st.waiting_since.get_or_insert(t);
         }
         let target = if !st.stopped_at_line && m.s_stop - front >= braking {
             Some((m.s_stop, idm))
@@ -538,6 +619,7 @@ impl Controller for Rule {
 
     fn reset(&mut self, _map: &Map) {
         self.state.clear();
+        self.tracks.by_id.clear();
     }
 
     fn act(
@@ -550,7 +632,14 @@ impl Controller for Rule {
     ) {
         for (c, o) in cavs.iter().zip(out.iter_mut()) {
             let st = self.state.entry(c.index).or_default();
-            let (clear, limit) = junction_check(map, info, c, false, &[], &mut self.scratch);
+            self.tracks.update(t, c.objects);
+            let opts = CheckOptions {
+                all_conflicts: false,
+                skip: &[],
+                margin_scale: st.margin_scale(t),
+            };
+            let (clear, limit) =
+                junction_check(map, info, c, opts, &self.tracks, &mut self.scratch);
             let a = rule_accel(t, map, info, c, st, clear, limit);
             *o = [a, steer_for(&map.movements[c.movement], c)];
         }
@@ -563,6 +652,7 @@ pub struct Aim {
     queue: Vec<usize>,
     granted: Vec<usize>,
     state: HashMap<usize, RuleState>,
+    tracks: Tracks,
     scratch: Vec<(usize, f64)>,
 }
 
@@ -593,6 +683,7 @@ impl Controller for Aim {
         self.queue.clear();
         self.granted.clear();
         self.state.clear();
+        self.tracks.by_id.clear();
     }
 
     fn act(
@@ -625,8 +716,14 @@ impl Controller for Aim {
             let st = self.state.entry(c.index).or_default();
             let granted_now = self.granted.contains(&c.index);
             let mut clear = granted_now;
+            self.tracks.update(t, c.objects);
+            let opts = CheckOptions {
+                all_conflicts: true,
+                skip: c.cav_ids,
+                margin_scale: st.margin_scale(t),
+            };
             let (human_clear, limit) =
-                junction_check(map, info, c, true, c.cav_ids, &mut self.scratch);
+                junction_check(map, info, c, opts, &self.tracks, &mut self.scratch);
             if !granted_now && self.queue.contains(&c.index) {
                 // FCFS: every earlier request must be granted or gone, and no granted CAV may
                 // share a conflict zone with this one.
@@ -669,4 +766,51 @@ fn conflicting(
     };
     map.conflicts_of(mine)
         .any(|c| c.0 == mv && s - VehicleParams::CAR.length / 2.0 <= c.2[1])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn car(id: u32, speed: f64) -> Perceived {
+        Perceived {
+            id,
+            class: ObjectClass::Car,
+            pos: [0.0, 0.0],
+            heading: 0.0,
+            vel: [speed, 0.0],
+            length: 4.5,
+            width: 1.8,
+        }
+    }
+
+    #[test]
+    fn the_gap_margins_shrink_only_after_waiting_long() {
+        let mut st = RuleState::default();
+        assert_eq!(st.margin_scale(100.0), 1.0, "not waiting");
+        st.waiting_since = Some(10.0);
+        assert_eq!(st.margin_scale(10.0 + IMPATIENCE_AFTER_S), 1.0);
+        let half = 10.0 + IMPATIENCE_AFTER_S + IMPATIENCE_RAMP_S / 2.0;
+        assert!((st.margin_scale(half) - 0.5).abs() < 1e-12);
+        assert_eq!(st.margin_scale(1e6), 0.0);
+        st.committed = true;
+        assert_eq!(st.margin_scale(1e6), 1.0, "a committed CAV no longer waits");
+    }
+
+    #[test]
+    fn tracks_estimate_a_braking_road_users_deceleration() {
+        let mut tr = Tracks::default();
+        // Braking at 2 m/s² from 10 m/s, frames every 0.1 s; the same frame twice counts once.
+        for k in 0..30 {
+            let t = 0.1 * k as f64;
+            tr.update(t, &[car(7, 10.0 - 2.0 * t), car(8, 6.0)]);
+            tr.update(t, &[car(7, 10.0 - 2.0 * t)]);
+        }
+        assert!((tr.accel(7) + 2.0).abs() < 0.05, "{}", tr.accel(7));
+        assert!(tr.accel(8).abs() < 1e-9);
+        assert_eq!(tr.accel(99), 0.0, "unknown track");
+        // A track seen again after a gap starts from zero, not from a stale difference.
+        tr.update(10.0, &[car(7, 9.0)]);
+        assert_eq!(tr.accel(7), 0.0);
+    }
 }
