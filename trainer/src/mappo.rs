@@ -74,7 +74,8 @@ use crate::nn::{
 };
 use crate::transitions::ActionLimits;
 
-/// One curriculum stage: `cavs` CAVs per episode for `share` of the run's episodes.
+/// One curriculum stage: `cavs` CAVs per episode, with the scene's moving road users scaled by
+/// `traffic`, for `share` of the run's episodes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Stage {
@@ -82,10 +83,44 @@ pub struct Stage {
     pub cavs: usize,
     /// Share of the episodes (the shares are normalised to sum to 1).
     pub share: f64,
+    /// Factor, 0 to 1, on the background traffic's arrival rates, the pedestrians' and the share
+    /// of episodes with a timed conflict (0: an empty junction, to learn the path first; 1, the
+    /// default: the configured scene). Evaluation always uses the configured scene.
+    #[serde(default = "one")]
+    pub traffic: f64,
 }
 
-/// The online stage's hyper-parameters. Defaults: the MAPPO paper's (Yu et al. 2022) for γ, λ,
-/// clip, epochs, gradient clip; the rest from runs measured here on cross4 with 1 CAV from the
+fn one() -> f64 {
+    1.0
+}
+
+impl Stage {
+    /// `cavs` CAVs in the configured scene for `share` of the episodes.
+    pub fn new(cavs: usize, share: f64) -> Stage {
+        Stage {
+            cavs,
+            share,
+            traffic: 1.0,
+        }
+    }
+
+    /// The simulator configuration of this stage, from the configured one.
+    pub fn sim(&self, base: &hil_sim::config::SimConfig) -> hil_sim::config::SimConfig {
+        let mut c = base.clone();
+        c.traffic.major_rate_vph *= self.traffic;
+        c.traffic.minor_rate_vph *= self.traffic;
+        c.pedestrians.rate_per_crosswalk_ph *= self.traffic;
+        c.scenario.conflict_share *= self.traffic;
+        c
+    }
+}
+
+/// The online stage's hyper-parameters. Defaults: the MAPPO paper's (Yu et al. 2022) for λ,
+/// clip, epochs, gradient clip; γ 0.995 rather than its 0.99, because at 10 Hz a 0.99 horizon
+/// (~10 s) hides the timeout 90 s ahead, so the deterministic policy learned to stop on the
+/// approach and stay stopped (deployed failures at 1 CAV: 56 % [53, 59] with 0.995 against 75 %
+/// [72, 77] with 0.99, 800 and 1,600 episodes from the same offline actors, 1,000 seeds); the
+/// rest from runs measured here on cross4 with 1 CAV from the
 /// offline actors (issue 6's note has them): 32 episodes per update, actor learning rate 1e-4
 /// decaying linearly (3e-4 did not learn), initial σ 0.2 before the squash, and uniform
 /// minibatches. Prioritized replay (`per: true`) is built and tested, but in those runs it made
@@ -180,7 +215,7 @@ impl Default for MappoConfig {
             episodes: 800,
             envs: 32,
             threads: 2,
-            gamma: 0.99,
+            gamma: 0.995,
             gae_lambda: 0.95,
             clip: 0.2,
             epochs: 5,
@@ -207,17 +242,12 @@ impl Default for MappoConfig {
             shared_actor: false,
             curriculum: vec![
                 Stage {
-                    cavs: 1,
-                    share: 0.3,
+                    traffic: 0.0,
+                    ..Stage::new(1, 0.15)
                 },
-                Stage {
-                    cavs: 2,
-                    share: 0.3,
-                },
-                Stage {
-                    cavs: 3,
-                    share: 0.4,
-                },
+                Stage::new(1, 0.2),
+                Stage::new(2, 0.3),
+                Stage::new(3, 0.35),
             ],
             maps: vec!["cross4".into(), TOWN03_730.into()],
             checkpoint_every: 200,
@@ -313,6 +343,9 @@ impl MappoConfig {
             if !pos(st.share) {
                 return bad("curriculum", "every stage needs a positive share");
             }
+            if !(0.0..=1.0).contains(&st.traffic) {
+                return bad("curriculum", "every stage's traffic must be 0 to 1");
+            }
         }
         if self.maps.is_empty() {
             return bad("maps", "needs at least one map");
@@ -325,16 +358,21 @@ impl MappoConfig {
 
     /// CAVs per episode for the update that starts at episode `done`.
     pub fn cavs_at(&self, done: usize) -> usize {
+        self.curriculum[self.stage_at(done)].cavs
+    }
+
+    /// The index of the curriculum stage of the update that starts at episode `done`.
+    pub fn stage_at(&self, done: usize) -> usize {
         let total: f64 = self.curriculum.iter().map(|s| s.share).sum();
         let mut edge = 0.0;
         let x = done as f64 / self.episodes.max(1) as f64;
-        for st in &self.curriculum {
+        for (i, st) in self.curriculum.iter().enumerate() {
             edge += st.share / total;
             if x < edge - 1e-12 {
-                return st.cavs;
+                return i;
             }
         }
-        self.curriculum.last().map_or(1, |s| s.cavs)
+        self.curriculum.len().saturating_sub(1)
     }
 }
 
@@ -1877,24 +1915,34 @@ mod tests {
             episodes: 100,
             ..MappoConfig::default()
         };
-        assert_eq!(cfg.cavs_at(0), 1);
-        assert_eq!(cfg.cavs_at(29), 1);
-        assert_eq!(cfg.cavs_at(30), 2);
-        assert_eq!(cfg.cavs_at(59), 2);
-        assert_eq!(cfg.cavs_at(60), 3);
-        assert_eq!(cfg.cavs_at(99), 3);
+        // Shares .15 (empty junction) / .2 / .3 / .35.
+        assert_eq!((cfg.stage_at(0), cfg.cavs_at(0)), (0, 1));
+        assert_eq!((cfg.stage_at(14), cfg.cavs_at(14)), (0, 1));
+        assert_eq!((cfg.stage_at(15), cfg.cavs_at(15)), (1, 1));
+        assert_eq!((cfg.stage_at(34), cfg.cavs_at(34)), (1, 1));
+        assert_eq!((cfg.stage_at(35), cfg.cavs_at(35)), (2, 2));
+        assert_eq!((cfg.stage_at(64), cfg.cavs_at(64)), (2, 2));
+        assert_eq!((cfg.stage_at(65), cfg.cavs_at(65)), (3, 3));
+        assert_eq!((cfg.stage_at(99), cfg.cavs_at(99)), (3, 3));
+        let base = hil_sim::config::SimConfig::default();
+        let empty = cfg.curriculum[0].sim(&base);
+        assert_eq!(empty.traffic.major_rate_vph, 0.0);
+        assert_eq!(empty.pedestrians.rate_per_crosswalk_ph, 0.0);
+        assert_eq!(empty.scenario.conflict_share, 0.0);
+        assert_eq!(cfg.curriculum[1].sim(&base), base);
     }
 
     #[test]
     fn bad_configurations_are_named() {
         type Spoil = fn(&mut MappoConfig);
-        let cases: [(&str, Spoil); 8] = [
+        let cases: [(&str, Spoil); 9] = [
             ("episodes", |c| c.episodes = 0),
             ("gamma", |c| c.gamma = 1.5),
             ("clip", |c| c.clip = 0.0),
             ("threads", |c| c.threads = 3),
             ("heads", |c| c.heads = 3),
             ("curriculum", |c| c.curriculum[0].cavs = 9),
+            ("curriculum", |c| c.curriculum[0].traffic = 1.5),
             ("maps", |c| c.maps.clear()),
             ("actor_lr", |c| c.actor_lr = f64::NAN),
         ];

@@ -185,12 +185,17 @@ pub fn run_on(
     let mut update = 0usize;
     while done < m.episodes {
         let map = update % setups.len();
-        let cavs = m.cavs_at(done);
+        let stage = m.stage_at(done);
+        let cavs = m.curriculum[stage].cavs;
         let count = m.envs.min(m.episodes - done);
-        let pool = match pools.entry((map, cavs)) {
+        let pool = match pools.entry((map, stage)) {
             std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::btree_map::Entry::Vacant(e) => {
-                let env = Env::new(&setups[map], cavs).map_err(OnlineError::from)?;
+                let setup = Setup {
+                    cfg: m.curriculum[stage].sim(&setups[map].cfg),
+                    ..setups[map].clone()
+                };
+                let env = Env::new(&setup, cavs).map_err(OnlineError::from)?;
                 e.insert(vec![env; m.envs])
             }
         };

@@ -1,6 +1,7 @@
 //! The online stage on hil_sim: runs are byte-for-byte repeatable and independent of the
 //! thread count; the exported weights load in the runtime; bad configurations are refused by
-//! name. (The learning test of the update itself is `mappo::bandit`.)
+//! name; and a short seeded run on the trivial scene improves the deployed policy's return (the
+//! learning test of the update alone is `mappo::bandit`).
 
 use hil_sim::config::SimConfig;
 use trainer::mappo::{MappoConfig, Stage};
@@ -35,10 +36,7 @@ fn tiny(episodes: usize, threads: usize) -> OnlineConfig {
             critic_lr: 1e-3,
             critic_warmup_updates: 1,
             init_log_std: -2.0,
-            curriculum: vec![Stage {
-                cavs: 1,
-                share: 1.0,
-            }],
+            curriculum: vec![Stage::new(1, 1.0)],
             maps: vec!["cross4".into()],
             checkpoint_every: 0,
             ..MappoConfig::default()
@@ -287,3 +285,46 @@ fn the_online_command_writes_its_outputs_and_refuses_bad_input() {
         "gamma",
     );
 }
+
+/// The deterministic policy's mean return and success rate on fixed seeds of the scene.
+fn eval_on(learner: &trainer::mappo::Learner, cfg: &OnlineConfig, seeds: &[u64]) -> (f64, f64) {
+    let (setups, _) = online::load_maps(cfg).unwrap();
+    let mut env = hil_sim::env::Env::new(&setups[0], 1).unwrap();
+    let r = learner.evaluate(&mut env, seeds);
+    let n = r.len() as f64;
+    let ok = r
+        .iter()
+        .filter(|x| x.1 == hil_sim::episode::Outcome::Success)
+        .count() as f64;
+    (r.iter().map(|x| x.0).sum::<f64>() / n, ok / n)
+}
+
+/// A real learning test: 160 episodes of MAPPO on the trivial scene (cross4, no other road
+/// user, 1 CAV), from the shipped policy, which drives it only about half the time, must raise
+/// the deterministic policy's mean return on 32 held-out seeds by at least 5 (a success is
+/// worth +10, leaving the road −20) and its success rate by at least 20 points. Should the
+/// shipped policy ever drive the empty junction near perfectly, this test needs a weaker start.
+#[test]
+fn a_short_run_on_the_trivial_scene_improves_the_return() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/default");
+    let init = runtime::policy::read_dir(&dir).unwrap();
+    let mut cfg = tiny(LEARN_EPISODES, 2);
+    cfg.mappo.envs = 16;
+    cfg.mappo.eval_every = 0;
+    cfg.mappo.actor_lr = 1e-4;
+    cfg.mappo.init_log_std = -1.6;
+    let seeds: Vec<u64> = (10_001..10_033).collect();
+    let before = trainer::mappo::Learner::new(cfg.mappo.clone(), Some(&init), 3);
+    let (r0, s0) = eval_on(&before, &cfg, &seeds);
+    let t = std::time::Instant::now();
+    let after = online::run(&cfg, Some(&init), 3, |_, _| Ok(())).unwrap();
+    let (r1, s1) = eval_on(&after, &cfg, &seeds);
+    eprintln!(
+        "trivial scene, 32 seeds: return {r0:.2} -> {r1:.2}, success {s0:.2} -> {s1:.2} ({:.0?})",
+        t.elapsed()
+    );
+    assert!(r1 > r0 + 5.0, "return {r0:.2} -> {r1:.2}");
+    assert!(s1 > s0 + 0.2, "success {s0:.2} -> {s1:.2}");
+}
+
+const LEARN_EPISODES: usize = 160;
