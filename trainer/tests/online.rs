@@ -300,14 +300,26 @@ fn eval_on(learner: &trainer::mappo::Learner, cfg: &OnlineConfig, seeds: &[u64])
 }
 
 /// A real learning test: 160 episodes of MAPPO on the trivial scene (cross4, no other road
-/// user, 1 CAV), from the shipped policy, which drives it only about half the time, must raise
-/// the deterministic policy's mean return on 32 held-out seeds by at least 5 (a success is
-/// worth +10, leaving the road −20) and its success rate by at least 20 points. Should the
-/// shipped policy ever drive the empty junction near perfectly, this test needs a weaker start.
+/// user, 1 CAV), from the shipped policy with its steering output offset by [`STEER_OFFSET`]
+/// (which then drives the empty junction only about half the time), must raise the
+/// deterministic policy's mean return on 32 held-out seeds by at least 5 (a success is worth
+/// +10, leaving the road −20) and its success rate by at least 20 points. Measured at commit
+/// time: return −0.97 → 13.32, success 0.53 → 0.97.
 #[test]
 fn a_short_run_on_the_trivial_scene_improves_the_return() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/default");
-    let init = runtime::policy::read_dir(&dir).unwrap();
+    let mut init = runtime::policy::read_dir(&dir).unwrap();
+    // A start that is worse in a way the scene can teach, whatever the shipped policy's
+    // quality: every actor's steering-rate output is pushed by a fixed offset before the squash,
+    // so it drifts to one side and leaves the road about half the time.
+    for f in &mut init {
+        let head = f
+            .tensors
+            .iter_mut()
+            .find(|t| t.name.as_str() == "head.bias")
+            .expect("a head bias");
+        head.data[1] += STEER_OFFSET;
+    }
     let mut cfg = tiny(LEARN_EPISODES, 2);
     cfg.mappo.envs = 16;
     cfg.mappo.eval_every = 0;
@@ -328,3 +340,5 @@ fn a_short_run_on_the_trivial_scene_improves_the_return() {
 }
 
 const LEARN_EPISODES: usize = 160;
+/// The offset on the steering rate's pre-squash output of the learning test's start.
+const STEER_OFFSET: f32 = 0.1;
