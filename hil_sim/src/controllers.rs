@@ -334,12 +334,13 @@ struct CheckOptions<'a> {
 /// A collision check on predicted occupation times, as Autoware's intersection module does: for
 /// each conflict zone ahead, the CAV's own window `[t_in, t_out]` (from its state, accelerating
 /// at 2 m/s² up to the curve or speed limit) is compared with the window of every perceived road
-/// user on a movement the CAV yields to (or on any conflicting movement when `opts.all_conflicts`),
-/// predicted at constant speed (one setting off, slower than 3 m/s, accelerating; one standing
-/// before the zone is taken to be waiting, like Autoware's stopped-object threshold, and so is
-/// one on a movement that must yield that is braking to a stop before the zone). Not clear if
-/// the other arrives less than `opts.margin_scale ×` [`MARGIN_AFTER_S`] after the CAV would leave
-/// and leaves less than `opts.margin_scale ×` [`MARGIN_BEFORE_S`] before it would arrive. Also not clear if any road user, whatever its
+/// user on a movement the CAV yields to (or on any conflicting movement when
+/// `opts.all_conflicts`), predicted at constant speed (one setting off, slower than 3 m/s,
+/// accelerating; one standing before the zone is taken to be waiting, like Autoware's
+/// stopped-object threshold, and so is one on a movement that must yield that is braking to a
+/// stop before the zone). Not clear if the other arrives less than `opts.margin_scale ×`
+/// [`MARGIN_AFTER_S`] after the CAV would leave and leaves less than `opts.margin_scale ×`
+/// [`MARGIN_BEFORE_S`] before it would arrive. Also not clear if any road user, whatever its
 /// right of way, is due at a zone ahead within 1.5 s and would need more than 3.5 m/s² to stop
 /// before it (one that is not going to yield). `creep_limit` is the arc length where the first
 /// conflict zone starts (the front bumper stays before it while waiting).
@@ -464,7 +465,8 @@ struct RuleState {
     at_limit_since: Option<f64>,
     clear_since: Option<f64>,
     stopped_at_line: bool,
-    /// When the CAV last came to a stop while waiting to enter (reset when it moves on).
+    /// When the CAV first stood at the stop line waiting to enter; it counts until the CAV
+    /// commits ([`RuleState::margin_scale`]).
     waiting_since: Option<f64>,
 }
 
