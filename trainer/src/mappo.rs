@@ -356,12 +356,8 @@ impl MappoConfig {
         Ok(())
     }
 
-    /// CAVs per episode for the update that starts at episode `done`.
-    pub fn cavs_at(&self, done: usize) -> usize {
-        self.curriculum[self.stage_at(done)].cavs
-    }
-
-    /// The index of the curriculum stage of the update that starts at episode `done`.
+    /// The index of the curriculum stage of the update that starts at episode `done` (0 for an
+    /// empty curriculum, which [`MappoConfig::validate`] refuses).
     pub fn stage_at(&self, done: usize) -> usize {
         let total: f64 = self.curriculum.iter().map(|s| s.share).sum();
         let mut edge = 0.0;
@@ -1915,15 +1911,17 @@ mod tests {
             episodes: 100,
             ..MappoConfig::default()
         };
-        // Shares .15 (empty junction) / .2 / .3 / .35.
-        assert_eq!((cfg.stage_at(0), cfg.cavs_at(0)), (0, 1));
-        assert_eq!((cfg.stage_at(14), cfg.cavs_at(14)), (0, 1));
-        assert_eq!((cfg.stage_at(15), cfg.cavs_at(15)), (1, 1));
-        assert_eq!((cfg.stage_at(34), cfg.cavs_at(34)), (1, 1));
-        assert_eq!((cfg.stage_at(35), cfg.cavs_at(35)), (2, 2));
-        assert_eq!((cfg.stage_at(64), cfg.cavs_at(64)), (2, 2));
-        assert_eq!((cfg.stage_at(65), cfg.cavs_at(65)), (3, 3));
-        assert_eq!((cfg.stage_at(99), cfg.cavs_at(99)), (3, 3));
+        // Shares .15 (empty junction, 1 CAV) / .2 (1 CAV) / .3 (2) / .35 (3).
+        let cavs: Vec<usize> = cfg.curriculum.iter().map(|s| s.cavs).collect();
+        assert_eq!(cavs, [1, 1, 2, 3]);
+        assert_eq!(cfg.stage_at(0), 0);
+        assert_eq!(cfg.stage_at(14), 0);
+        assert_eq!(cfg.stage_at(15), 1);
+        assert_eq!(cfg.stage_at(34), 1);
+        assert_eq!(cfg.stage_at(35), 2);
+        assert_eq!(cfg.stage_at(64), 2);
+        assert_eq!(cfg.stage_at(65), 3);
+        assert_eq!(cfg.stage_at(99), 3);
         let base = hil_sim::config::SimConfig::default();
         let empty = cfg.curriculum[0].sim(&base);
         assert_eq!(empty.traffic.major_rate_vph, 0.0);
