@@ -3,6 +3,9 @@
 //! sensors had seen it; or where a timed-out CAV stood.
 //!
 //! `cargo run --release -p hil_sim --example failures -- CONTROLLER EPISODES [MAP] [CAVS]`
+//!
+//! CONTROLLER is `rule`, `rule-bev`, `aim`, or `policy:DIR` (the runtime in-process on the weight
+//! files in DIR, safety filter on) or `policy-raw:DIR` (filter off).
 
 use hil_sim::config::SimConfig;
 use hil_sim::episode::{self, Outcome, Setup};
@@ -16,8 +19,14 @@ fn main() {
     let map_name = args.get(3).map(String::as_str).unwrap_or("cross4");
     let cavs: usize = args.get(4).and_then(|s| s.parse().ok()).unwrap_or(1);
     let m = map::load(map_name).unwrap_or_else(|e| panic!("{e}"));
-    let setup = Setup::new(m, SimConfig::default());
-    let mut ctl = controllers::by_name(name).unwrap_or_else(|| panic!("no controller {name}"));
+    let setup = Setup::new(m.clone(), SimConfig::default());
+    let mut ctl: Box<dyn controllers::Controller + Send> = match name.split_once(':') {
+        Some((kind @ ("policy" | "policy-raw"), dir)) => Box::new(
+            hil_sim::sil::InProcess::load(&m, dir.as_ref(), kind == "policy")
+                .unwrap_or_else(|e| panic!("{e}")),
+        ),
+        _ => controllers::by_name(name).unwrap_or_else(|| panic!("no controller {name}")),
+    };
     for seed in 1..=n {
         let mut state = String::new();
         let (r, rec) = episode::run_inspect(&setup, ctl.as_mut(), cavs, seed, true, |w| {
@@ -29,6 +38,32 @@ fn main() {
                         &format!(
                         "\n    #{} {:?} {}->{} s-entry={:.1} v={:.1} waits(yield, exit, zone)={:?}",
                         v.id, v.kind, m.entry, m.exit, v.s - m.s_entry, v.k.speed, w.wait_reasons(i)
+                    );
+                }
+            }
+            // What stands within 12 m of each CAV (a CAV held back far from the junction).
+            for cav in w.vehicles.iter().filter(|v| v.kind == AgentKind::Cav) {
+                let near = |c: [f64; 2]| hil_sim::geom::dist(c, cav.k.pos) < 12.0;
+                for v in w
+                    .vehicles
+                    .iter()
+                    .filter(|v| v.id != cav.id && near(v.k.pos))
+                {
+                    state += &format!(
+                        "\n    near CAV #{}: #{} {:?} at ({:.1}, {:.1}) v={:.1}",
+                        cav.id, v.id, v.kind, v.k.pos[0], v.k.pos[1], v.k.speed
+                    );
+                }
+                for (id, b) in w.parked.iter().filter(|(_, b)| near(b.c)) {
+                    state += &format!(
+                        "\n    near CAV #{}: parked #{id} at ({:.1}, {:.1})",
+                        cav.id, b.c[0], b.c[1]
+                    );
+                }
+                for p in w.peds.iter().filter(|p| near(p.pos)) {
+                    state += &format!(
+                        "\n    near CAV #{}: walker #{} at ({:.1}, {:.1})",
+                        cav.id, p.id, p.pos[0], p.pos[1]
                     );
                 }
             }
@@ -73,9 +108,18 @@ fn main() {
             for tr in rec.tracks.iter().filter(|t| t.kind == AgentKind::Cav) {
                 if let (Some(p0), Some(p)) = (tr.points.first(), tr.points.last()) {
                     print!(
-                        " | CAV from ({:.0}, {:.0}) now at ({:.1}, {:.1}) v={:.1}",
-                        p0.x, p0.y, p.x, p.y, p.speed
+                        " | CAV from ({:.0}, {:.0}) now at ({:.1}, {:.1}) v={:.1} a={:.2}",
+                        p0.x, p0.y, p.x, p.y, p.speed, p.accel
                     );
+                    // When it last moved, and how far from the junction's centre it stopped.
+                    let moving = tr.points.iter().rposition(|q| q.speed > 0.1);
+                    if let Some(k) = moving {
+                        print!(
+                            " stopped since t={:.1} at r={:.1} m",
+                            tr.points[k].t,
+                            p.x.hypot(p.y)
+                        );
+                    }
                 }
             }
         }

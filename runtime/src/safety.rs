@@ -6,9 +6,12 @@
 //! - the CAV follows a kinematic bicycle from its BEV pose and speed and its reported steering
 //!   angle, under the command held (speed never below zero, steering angle within
 //!   ±[`SafetyConfig::max_steer`]);
-//! - bodies are discs: a vehicle two along its length (radius covering its half), a pedestrian
-//!   one of [`PEDESTRIAN_RADIUS_M`]; a conflict is two discs closer than the sum of their radii
-//!   plus [`SafetyConfig::margin_m`].
+//! - a vehicle is its oriented box (the plant's collision shape), a pedestrian a disc of
+//!   [`PEDESTRIAN_RADIUS_M`]; a conflict is the CAV's box coming closer than
+//!   [`SafetyConfig::margin_m`] to another body (separating axes for two boxes, distance to the
+//!   box for a disc). Discs covering a car's halves (the first version) reach 0.5 m beyond its
+//!   sides, so a car parked on the shoulder, 2.9 m from the lane's centre, blocked the lane: the
+//!   filter braked the CAV to a stop beside it and held it there until the episode timed out.
 //!
 //! If the command's prediction has a conflict and the braking plan (deceleration
 //! [`SafetyConfig::brake_mps2`], steering held) has none, the command becomes that braking plan
@@ -90,43 +93,85 @@ impl std::error::Error for SafetyError {}
 /// Most prediction steps (horizon / step).
 pub const MAX_STEPS: usize = 64;
 
+/// A road user's shape at one instant: an oriented box (vehicles, as the plant's collision check
+/// uses) or a disc (pedestrians).
 #[derive(Clone, Copy, Debug)]
 struct Body {
-    discs: [[f32; 2]; 2],
-    n: usize,
-    radius: f32,
+    /// Centre, m.
+    c: [f32; 2],
+    /// Unit vector along the heading.
+    u: [f32; 2],
+    /// Half length and half width, m; for a disc, both are its radius.
+    half: [f32; 2],
+    disc: bool,
+}
+
+impl Body {
+    const EMPTY: Body = Body {
+        c: [0.0; 2],
+        u: [1.0, 0.0],
+        half: [0.0; 2],
+        disc: true,
+    };
+
+    /// The same body moved by `d`.
+    fn shifted(mut self, d: [f32; 2]) -> Body {
+        self.c = [self.c[0] + d[0], self.c[1] + d[1]];
+        self
+    }
+
+    /// Half the extent of this body along the unit axis `a`.
+    fn radius_along(&self, a: [f32; 2]) -> f32 {
+        if self.disc {
+            return self.half[0];
+        }
+        let along = (self.u[0] * a[0] + self.u[1] * a[1]).abs();
+        let across = (self.u[1] * a[0] - self.u[0] * a[1]).abs();
+        self.half[0] * along + self.half[1] * across
+    }
+
+    /// Distance from `p` to the box (0 inside); only for boxes.
+    fn box_distance(&self, p: [f32; 2]) -> f32 {
+        let (dx, dy) = (p[0] - self.c[0], p[1] - self.c[1]);
+        let along = (dx * self.u[0] + dy * self.u[1]).abs() - self.half[0];
+        let across = (dy * self.u[0] - dx * self.u[1]).abs() - self.half[1];
+        along.max(0.0).hypot(across.max(0.0))
+    }
 }
 
 fn body(x: f32, y: f32, heading: f32, length: f32, width: f32, pedestrian: bool) -> Body {
     if pedestrian {
         return Body {
-            discs: [[x, y]; 2],
-            n: 1,
-            radius: PEDESTRIAN_RADIUS_M,
+            c: [x, y],
+            u: [1.0, 0.0],
+            half: [PEDESTRIAN_RADIUS_M; 2],
+            disc: true,
         };
     }
-    let (length, width) = (length.max(0.5), width.max(0.5));
-    let q = length / 4.0;
-    let (c, s) = (heading.cos(), heading.sin());
     Body {
-        discs: [[x + c * q, y + s * q], [x - c * q, y - s * q]],
-        n: 2,
-        radius: (q * q + width * width / 4.0).sqrt(),
+        c: [x, y],
+        u: [heading.cos(), heading.sin()],
+        half: [length.max(0.5) / 2.0, width.max(0.5) / 2.0],
+        disc: false,
     }
 }
 
+/// Whether `a` (a box, the CAV) and `b` come closer than `margin`: the separating-axis test on
+/// `a` grown by `margin` for two boxes, the distance from the disc's centre for a disc.
 fn overlap(a: &Body, b: &Body, margin: f32) -> bool {
-    let reach = a.radius + b.radius + margin;
-    let r2 = reach * reach;
-    for p in &a.discs[..a.n] {
-        for q in &b.discs[..b.n] {
-            let (dx, dy) = (p[0] - q[0], p[1] - q[1]);
-            if dx * dx + dy * dy < r2 {
-                return true;
-            }
-        }
+    if b.disc {
+        return a.box_distance(b.c) < b.half[0] + margin;
     }
-    false
+    let grown = Body {
+        half: [a.half[0] + margin, a.half[1] + margin],
+        ..*a
+    };
+    let d = [b.c[0] - a.c[0], b.c[1] - a.c[1]];
+    [a.u, [-a.u[1], a.u[0]], b.u, [-b.u[1], b.u[0]]]
+        .iter()
+        .all(|&ax| {
+            (d[0] * ax[0] + d[1] * ax[1]).abs() < grown.radius_along(ax) + b.radius_along(ax)
+        })
 }
 
 /// The safety filter.
@@ -164,14 +209,7 @@ impl SafetyFilter {
         Ok(SafetyFilter {
             cfg,
             steps,
-            near: [(
-                Body {
-                    discs: [[0.0; 2]; 2],
-                    n: 0,
-                    radius: 0.0,
-                },
-                [0.0; 2],
-            ); crate::wire::MAX_OBJECTS],
+            near: [(Body::EMPTY, [0.0; 2]); crate::wire::MAX_OBJECTS],
         })
     }
 
@@ -264,12 +302,7 @@ impl SafetyFilter {
             v = v_next;
             let me = body(x, y, heading, ego.length, ego.width, false);
             for (b, vel) in &self.near[..near] {
-                let (sx, sy) = (vel[0] * t, vel[1] * t);
-                let mut other = *b;
-                for d in &mut other.discs {
-                    d[0] += sx;
-                    d[1] += sy;
-                }
+                let other = b.shifted([vel[0] * t, vel[1] * t]);
                 if overlap(&me, &other, self.cfg.margin_m) {
                     return true;
                 }
@@ -302,8 +335,13 @@ mod tests {
 
     /// A CAV (object 1) at the origin heading east at 10 m/s, commanded `accel`, and the others.
     fn scene(accel: f32, others: &[BevObject]) -> (BevFrame, CommandFrame) {
+        scene_with(car(1, 0.0, 0.0, 0.0, 10.0), accel, others)
+    }
+
+    /// The CAV `ego` (object 1), commanded `accel`, and the others.
+    fn scene_with(ego: BevObject, accel: f32, others: &[BevObject]) -> (BevFrame, CommandFrame) {
         let mut f = BevFrame::EMPTY;
-        f.push_object(car(1, 0.0, 0.0, 0.0, 10.0)).unwrap();
+        f.push_object(ego).unwrap();
         for o in others {
             f.push_object(*o).unwrap();
         }
@@ -356,6 +394,45 @@ mod tests {
         let before = out;
         assert_eq!(filter().apply(&f, &mut out), SafetyOutcome::default());
         assert_eq!(out, before);
+    }
+
+    #[test]
+    fn a_car_parked_on_the_shoulder_does_not_stop_the_cav() {
+        // hil_sim parks cars with their centre lane_width / 2 + width / 2 + 0.25 = 2.9 m to the
+        // right of a 3.5 m lane's centre. Driving past it (and starting from rest beside it) is
+        // safe; the first version's discs saw a conflict and held the CAV there.
+        let parked = car(2, 12.0, -2.9, 0.0, 0.0);
+        let (f, mut out) = scene(1.0, &[parked]);
+        let before = out;
+        assert_eq!(filter().apply(&f, &mut out), SafetyOutcome::default());
+        assert_eq!(out, before);
+        let (f, mut out) = scene_with(car(1, 12.0, 0.0, 0.0, 0.0), 1.0, &[parked]);
+        assert_eq!(filter().apply(&f, &mut out), SafetyOutcome::default());
+        // The same car standing in the lane 15 m ahead is a conflict braking avoids.
+        let in_lane = car(2, 25.0, 0.0, 0.0, 0.0);
+        let (f, mut out) = scene(1.0, &[in_lane]);
+        assert_eq!(filter().apply(&f, &mut out).overrides, 1);
+    }
+
+    #[test]
+    fn box_overlap_follows_the_boxes_and_the_margin() {
+        let a = body(0.0, 0.0, 0.0, 4.0, 2.0, false);
+        // Side by side, 2.2 m apart centre to centre: 0.2 m of clearance.
+        let side = body(0.0, 2.2, 0.0, 4.0, 2.0, false);
+        assert!(!overlap(&a, &side, 0.1));
+        assert!(overlap(&a, &side, 0.3));
+        // Rotated 45° above it: its lowest corner is (2 + 1)/√2 below its centre, the gap to a's
+        // top side (y = 1) is 3.2 - 3/√2 - 1 ≈ 0.079 m.
+        let rot = body(0.0, 3.2, core::f32::consts::FRAC_PI_4, 4.0, 2.0, false);
+        let gap = 3.2 - 3.0 / 2.0f32.sqrt() - 1.0;
+        assert!(gap > 0.0);
+        assert!(!overlap(&a, &rot, gap - 0.01));
+        assert!(overlap(&a, &rot, gap + 0.01));
+        // A pedestrian 0.5 m beyond the front corner's diagonal.
+        let ped = body(2.0 + 0.6, 1.0 + 0.6, 0.0, 0.5, 0.5, true);
+        let d = 0.6f32.hypot(0.6) - PEDESTRIAN_RADIUS_M;
+        assert!(!overlap(&a, &ped, d - 0.01));
+        assert!(overlap(&a, &ped, d + 0.01));
     }
 
     #[test]
