@@ -2,7 +2,8 @@
 //! movements, speeds, whether the other party drove without yielding and how long the CAV's own
 //! sensors had seen it; or where a timed-out CAV stood.
 //!
-//! `cargo run --release -p hil_sim --example failures -- CONTROLLER EPISODES [MAP] [CAVS]`
+//! `cargo run --release -p hil_sim --example failures -- CONTROLLER EPISODES [MAP] [CAVS] [empty]`
+//! (`empty`: no background traffic or pedestrians, as the online curriculum's first stage).
 //!
 //! CONTROLLER is `rule`, `rule-bev`, `aim`, or `policy:DIR` (the runtime in-process on the weight
 //! files in DIR, safety filter on) or `policy-raw:DIR` (filter off).
@@ -19,7 +20,14 @@ fn main() {
     let map_name = args.get(3).map(String::as_str).unwrap_or("cross4");
     let cavs: usize = args.get(4).and_then(|s| s.parse().ok()).unwrap_or(1);
     let m = map::load(map_name).unwrap_or_else(|e| panic!("{e}"));
-    let setup = Setup::new(m.clone(), SimConfig::default());
+    let mut cfg = SimConfig::default();
+    if args.get(5).map(String::as_str) == Some("empty") {
+        cfg.traffic.major_rate_vph = 0.0;
+        cfg.traffic.minor_rate_vph = 0.0;
+        cfg.pedestrians.rate_per_crosswalk_ph = 0.0;
+        cfg.scenario.conflict_share = 0.0;
+    }
+    let setup = Setup::new(m.clone(), cfg);
     let mut ctl: Box<dyn controllers::Controller + Send> = match name.split_once(':') {
         Some((kind @ ("policy" | "policy-raw"), dir)) => Box::new(
             hil_sim::sil::InProcess::load(&m, dir.as_ref(), kind == "policy")
