@@ -527,17 +527,15 @@ impl Cql {
 
     fn target_q(&self, b: &Batch) -> Array1<f32> {
         let a_next = self.actor.act(b.next.clone());
-        let mut q_min: Option<Array2<f32>> = None;
-        for t in &self.targets {
-            let q = t.forward(b.next.view(), a_next.clone(), 1).q;
-            q_min = Some(match q_min {
-                None => q,
-                Some(m) => ndarray::Zip::from(&m)
-                    .and(&q)
-                    .map_collect(|&x, &y| x.min(y)),
-            });
-        }
-        let q = q_min.expect("two critics").column(0).to_owned();
+        let [t0, t1] = &self.targets;
+        let (q0, q1) = pair(
+            self.cfg.threads,
+            || t0.forward(b.next.view(), a_next.clone(), 1).q,
+            || t1.forward(b.next.view(), a_next.clone(), 1).q,
+        );
+        let q = ndarray::Zip::from(q0.column(0))
+            .and(q1.column(0))
+            .map_collect(|&x, &y| x.min(y));
         let g = self.cfg.gamma as f32;
         ndarray::Zip::from(&b.rew)
             .and(&b.done)
@@ -603,17 +601,7 @@ impl Cql {
         };
         let [c0, c1] = &mut self.critics;
         let [o0, o1] = &mut self.critic_opt;
-        // The two critics are independent: with two threads each runs the same code on its
-        // own network, so the result is identical to one thread's.
-        let ((td0, cql0), (td1, cql1)) = if self.cfg.threads > 1 {
-            std::thread::scope(|sc| {
-                let h = sc.spawn(|| step(c1, o1));
-                let first = step(c0, o0);
-                (first, h.join().expect("critic thread"))
-            })
-        } else {
-            (step(c0, o0), step(c1, o1))
-        };
+        let ((td0, cql0), (td1, cql1)) = pair(self.cfg.threads, || step(c0, o0), || step(c1, o1));
         let mut losses = Losses {
             q1_loss: td0,
             q2_loss: td1,
@@ -632,8 +620,13 @@ impl Cql {
 
     fn update_actor(&mut self, b: &Batch, losses: &mut Losses) {
         let (_, a, cache) = self.actor.forward(b.obs.clone());
-        let p0 = self.critics[0].forward(b.obs.view(), a.clone(), 1);
-        let p1 = self.critics[1].forward(b.obs.view(), a.clone(), 1);
+        let threads = self.cfg.threads;
+        let [c0, c1] = &mut self.critics;
+        let (p0, p1) = pair(
+            threads,
+            || c0.forward(b.obs.view(), a.clone(), 1),
+            || c1.forward(b.obs.view(), a.clone(), 1),
+        );
         let lambda_bc = self.cfg.lambda_bc as f32;
         let mut parts = actor_loss(
             p0.q.view(),
@@ -652,8 +645,11 @@ impl Cql {
         }
         // Critic gradients from this pass are scratch: they are zeroed before the critics'
         // next step.
-        let da0 = self.critics[0].backward(b.obs.view(), &p0, parts.dq[0].view());
-        let da1 = self.critics[1].backward(b.obs.view(), &p1, parts.dq[1].view());
+        let (da0, da1) = pair(
+            threads,
+            || c0.backward(b.obs.view(), &p0, parts.dq[0].view()),
+            || c1.backward(b.obs.view(), &p1, parts.dq[1].view()),
+        );
         let da = da0 + da1 + &parts.da;
         let dy = tanh_backward(&a, da.view());
         self.actor.params.zero_grad();
@@ -665,6 +661,28 @@ impl Cql {
         losses.bc = parts.bc;
         losses.q_mean = parts.q_mean;
         losses.actor_loss = parts.loss;
+    }
+}
+
+/// Runs `a` and `b`, on two threads when `threads > 1`. The twin critics (and their targets) are
+/// independent, so each thread runs the same code on its own network and the results are the
+/// same bytes as on one thread.
+fn pair<A: Send, B: Send>(
+    threads: usize,
+    a: impl FnOnce() -> A + Send,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    if threads > 1 {
+        std::thread::scope(|sc| {
+            let h = sc.spawn(|| {
+                flush_denormals();
+                b()
+            });
+            let first = a();
+            (first, h.join().expect("critic thread"))
+        })
+    } else {
+        (a(), b())
     }
 }
 
