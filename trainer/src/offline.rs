@@ -114,6 +114,14 @@ pub struct DataConfig {
     pub along_m: f64,
     /// Time over which that displacement blends back, s.
     pub blend_s: f64,
+    /// Largest speed offset of a copy at its start, m/s (uniform in ±). Off by default: with
+    /// ±3 m/s the cloned policy stopped short of the junction less often, but left the road
+    /// more (session 7, 1,000 seeds of cross4 with 1 CAV, safety filter on: 43.8 % [40.8, 46.9]
+    /// failures with 39 timeouts and 312 off the road, against 34.9 % [32.0, 37.9] with 72 and
+    /// 218 without it, the same random draws otherwise).
+    pub speed_mps: f64,
+    /// Time over which the speed offset blends back, s.
+    pub speed_blend_s: f64,
 }
 
 impl Default for DataConfig {
@@ -126,6 +134,8 @@ impl Default for DataConfig {
             blend_m: 20.0,
             along_m: 3.0,
             blend_s: 3.0,
+            speed_mps: 0.0,
+            speed_blend_s: 6.0,
         }
     }
 }
@@ -157,6 +167,12 @@ impl DataConfig {
         }
         if !(self.blend_s.is_finite() && self.blend_s >= 0.5 && self.blend_s <= 20.0) {
             return bad("data.blend_s", "must be in [0.5, 20]");
+        }
+        if !(self.speed_mps.is_finite() && (0.0..=6.0).contains(&self.speed_mps)) {
+            return bad("data.speed_mps", "must be in [0, 6]");
+        }
+        if !(self.speed_blend_s.is_finite() && (1.0..=20.0).contains(&self.speed_blend_s)) {
+            return bad("data.speed_blend_s", "must be in [1, 20]");
         }
         Ok(())
     }
@@ -363,6 +379,8 @@ pub fn load(
                         along_m: rng.range(-cfg.along_m, cfg.along_m),
                         blend_m: cfg.blend_m,
                         blend_s: cfg.blend_s,
+                        speed_mps: rng.range(-cfg.speed_mps, cfg.speed_mps),
+                        speed_blend_s: cfg.speed_blend_s,
                     };
                     let Some(p) = scenes::perturbed(&scene, k0, &how, DT) else {
                         continue;

@@ -595,6 +595,10 @@ pub struct Perturbation {
     pub blend_m: f64,
     /// Time over which the along-path part blends back, s.
     pub blend_s: f64,
+    /// Speed offset at the start, m/s: faster than the recorded driver (positive) or slower.
+    pub speed_mps: f64,
+    /// Time over which the speed offset blends back, s.
+    pub speed_blend_s: f64,
 }
 
 fn quintic(u: f64) -> (f64, f64) {
@@ -606,6 +610,16 @@ fn quintic(u: f64) -> (f64, f64) {
     )
 }
 
+fn hermite_slope(u: f64) -> (f64, f64) {
+    // 0 with slope 1 at u = 0 → 0 with zero slope and curvature at u = 1 (and no curvature at
+    // 0), and its derivative.
+    let (u2, u3, u4, u5) = (u * u, u * u * u, u * u * u * u, u * u * u * u * u);
+    (
+        u - 6.0 * u3 + 8.0 * u4 - 3.0 * u5,
+        1.0 - 18.0 * u2 + 32.0 * u3 - 15.0 * u4,
+    )
+}
+
 /// A copy of `scene` from step `k0` on that starts off the recording — displaced sideways,
 /// turned, and ahead of or behind the recorded position along the path — and blends back onto
 /// it: the "synthesized perturbations" of ChauffeurNet (Bansal et al. 2018), which show a
@@ -613,10 +627,15 @@ fn quintic(u: f64) -> (f64, f64) {
 /// the path: nearer to or farther from the car ahead and the conflict zone than the driver was)
 /// that recordings of good drivers never contain.
 ///
-/// - Along the path: the copy's arc length is the recorded one plus `along_m · h(t / blend_s)`,
-///   `h` the quintic from 1 to 0 with zero slope and curvature at both ends, kept
-///   non-decreasing (a car does not back up) and on the recorded stretch of path; its position
-///   and heading are the recording's at that arc length, its speed the arc length's rate.
+/// - Along the path: the copy's arc length is the recorded one plus `along_m · h(t / blend_s)`
+///   plus `speed_mps · T · g(t / T)` with `T = speed_blend_s`, where `h` is the quintic from 1 to
+///   0 with zero slope and curvature at both ends and `g` the quintic from 0 with slope 1 to 0
+///   with zero slope and curvature; kept non-decreasing (a car does not back up) and on the
+///   recorded stretch of path. Its position and heading are the recording's at that arc length,
+///   its speed the arc length's rate. So a copy starts `speed_mps` faster (or slower) than the
+///   driver was, and its actions show how to get back to the recorded speed profile: the
+///   lesson a cloned policy needs when it enters at a speed the drivers at that spot did not
+///   have (their speed there is confounded with why they were braking).
 /// - Sideways: the offset `d(s)` over the distance the copy drives is the quintic Hermite curve
 ///   from `lateral_m` with slope `tan heading_rad` and no curvature to 0 with no slope and no
 ///   curvature at `blend_m`, along the left normal; the heading turns by `atan d'(s)`. Zero
@@ -668,13 +687,17 @@ pub fn perturbed(scene: &Scene, k0: usize, p: &Perturbation, dt: f64) -> Option<
     };
     let n = all.len() - k0;
     let h_steps = (p.blend_s / dt).max(1.0);
+    let v_steps = (p.speed_blend_s / dt).max(1.0);
     let mut arc = Vec::with_capacity(n);
     for k in 0..n {
-        let shift = if (k as f64) < h_steps {
+        let mut shift = if (k as f64) < h_steps {
             p.along_m * quintic(k as f64 / h_steps).0
         } else {
             0.0
         };
+        if (k as f64) < v_steps {
+            shift += p.speed_mps * p.speed_blend_s * hermite_slope(k as f64 / v_steps).0;
+        }
         let mut x = (dist[k0 + k] + shift).clamp(0.0, total);
         if let Some(&prev) = arc.last() {
             x = f64::max(x, prev);
@@ -688,10 +711,9 @@ pub fn perturbed(scene: &Scene, k0: usize, p: &Perturbation, dt: f64) -> Option<
         }
         let u = s / p.blend_m;
         let (h0, dh0) = quintic(u);
-        let (u2, u3, u4, u5) = (u * u, u * u * u, u * u * u * u, u * u * u * u * u);
-        let d = p.lateral_m * h0 + m0 * (u - 6.0 * u3 + 8.0 * u4 - 3.0 * u5);
-        let slope =
-            (p.lateral_m * dh0 + m0 * (1.0 - 18.0 * u2 + 32.0 * u3 - 15.0 * u4)) / p.blend_m;
+        let (g, dg) = hermite_slope(u);
+        let d = p.lateral_m * h0 + m0 * g;
+        let slope = (p.lateral_m * dh0 + m0 * dg) / p.blend_m;
         (d, slope)
     };
     let mut hint = 0;

@@ -67,8 +67,9 @@ fn recorded_drives_are_scenes_and_replaying_their_actions_reproduces_them() {
     assert!(close * 10 >= list.len() * 8, "{close} close");
 }
 
-/// A perturbed copy starts displaced and turned as asked, is back on the recorded path after
-/// the blend distance, and its own estimated actions, replayed open loop, drive it back too.
+/// A perturbed copy starts displaced and turned (or slower) as asked, is back on the recorded
+/// path (and speed) after the blend distance (time), and its own estimated actions, replayed
+/// open loop, drive it back too.
 #[test]
 fn perturbed_copies_start_off_the_path_and_rejoin_it() {
     let (rec, _) = common::simulate(180.0, 13);
@@ -81,6 +82,7 @@ fn perturbed_copies_start_off_the_path_and_rejoin_it() {
     let (list, _) = scenes::scenes_of(&r, &fs, &routes, 0.1);
     let w = RewardWeights::default();
     let mut checked = 0;
+    let mut slowed = 0;
     for s in &list {
         let path =
             runtime::geometry::JunctionGeometry::route(&routes, s.route.0, s.route.1).unwrap();
@@ -91,6 +93,8 @@ fn perturbed_copies_start_off_the_path_and_rejoin_it() {
             along_m: 0.0,
             blend_m: 20.0,
             blend_s: 3.0,
+            speed_mps: 0.0,
+            speed_blend_s: 6.0,
         };
         let Some(p) = scenes::perturbed(s, 5, &how, 0.1) else {
             continue;
@@ -108,6 +112,35 @@ fn perturbed_copies_start_off_the_path_and_rejoin_it() {
             (back.pos[0] - orig.pos[0]).hypot(back.pos[1] - orig.pos[1]) < 1e-9,
             "on the recorded path at the end"
         );
+        // Slower by 3 m/s at the start, back on the recorded speed profile and position after
+        // 6 s, and its accelerations make up the difference.
+        let slow = scenes::Perturbation {
+            lateral_m: 0.0,
+            heading_rad: 0.0,
+            speed_mps: -3.0,
+            ..how
+        };
+        if s.states[5].speed > 4.0 && s.states.len() > 80 {
+            let q = scenes::perturbed(s, 5, &slow, 0.1).unwrap();
+            let v0 = q.states[0].speed - s.states[5].speed;
+            assert!((v0 + 3.0).abs() < 0.2, "starts 3 m/s slower: {v0:+.2}");
+            let (a, b) = (&q.states[60], &s.states[65]);
+            assert!((a.pos[0] - b.pos[0]).hypot(a.pos[1] - b.pos[1]) < 1e-9);
+            assert!(
+                (a.speed - b.speed).abs() < 0.2,
+                "{} vs {}",
+                a.speed,
+                b.speed
+            );
+            let gained: f64 = (0..60)
+                .map(|k| (q.actions[k][0] - s.actions[5 + k][0]) * 0.1)
+                .sum();
+            assert!(
+                (gained - 3.0).abs() < 0.3,
+                "accelerates 3 m/s more: {gained:.2}"
+            );
+            slowed += 1;
+        }
         let mut k = 0;
         let replayed = scenes::replay(&p, &fs, &routes, &w, r.meta.speed_limit, 0.1, |_| {
             let a = p.actions.get(k).copied().unwrap_or([0.0, 0.0]);
@@ -122,4 +155,5 @@ fn perturbed_copies_start_off_the_path_and_rejoin_it() {
         );
     }
     assert!(checked >= 15, "{checked} copies checked");
+    assert!(slowed >= 10, "{slowed} slowed copies checked");
 }
