@@ -128,6 +128,15 @@ impl Stage {
 /// fixed seeds 0.30 against 0.48 uniform after 480 episodes); with the weights rescaled per
 /// minibatch the one comparison so far was level after 350 episodes. Until it measures better
 /// it is an option, not the default.
+///
+/// Session 7: σ follows a schedule from 0.2 to 0.03 (`final_log_std` −3.5) instead of being
+/// learned, and model selection (`select_every` 8) ends the run with the best-scoring actors.
+/// From the same offline actors, 960 episodes on cross4 with 1 CAV, deployed with the safety
+/// filter on 1,000 seeds: learned σ (it stayed at 0.20) 49.8 % [46.7, 52.9] failures, 185
+/// timeouts; scheduled σ 44.6 % [41.5, 47.7], 48 timeouts; the offline actors themselves
+/// 43.8 % [40.8, 46.9], 39 timeouts. With a learned σ the training episodes never show the
+/// deployed policy's stop (the noise, rectified at 0 m/s, makes a standing car creep off), so
+/// fine-tuning taught the stop back.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MappoConfig {
@@ -161,6 +170,12 @@ pub struct MappoConfig {
     pub init_log_std: f64,
     /// Lower bound of log σ.
     pub min_log_std: f64,
+    /// If set, log σ is not learned but follows a schedule: from `init_log_std` linearly to this
+    /// over the run (set after each update for the next rollouts, [`Learner::schedule_sigma`]). With a learned σ that stays
+    /// near its start, the training episodes never show what the deployed (noise-free) policy
+    /// does: rectified by the speed's floor at 0, the noise makes a standing car creep off, so a
+    /// policy that stops for good when deployed never does so in training.
+    pub final_log_std: Option<f64>,
     /// Steps each agent's exploration noise is held for (1: fresh every step). Held noise
     /// explores what matters here — seconds of acceleration or steering — instead of 0.1 s
     /// jitters that average out; each step's action is still distributed `N(μ, σ²)` before the
@@ -204,7 +219,19 @@ pub struct MappoConfig {
     /// Episodes of each such evaluation (seeds `1 … eval_episodes`; training episodes' seeds are
     /// hashed and do not repeat them).
     pub eval_episodes: usize,
+    /// Model selection: before the first update, every this many updates and after the last,
+    /// the deterministic policy is scored on validation episodes (seeds from
+    /// [`SELECT_SEED0`], disjoint from evaluation's and training's) and the run ends with the
+    /// best-scoring actors — the initial ones among them, so fine-tuning that does not help
+    /// leaves the pre-trained policy. 0: off, the run ends with the last actors.
+    pub select_every: usize,
+    /// Validation episodes per CAV count of the curriculum in each score; the score is the
+    /// success rate on the first map with its full traffic, averaged over those counts.
+    pub select_episodes: usize,
 }
+
+/// First seed of the model-selection episodes ([`MappoConfig::select_every`]).
+pub const SELECT_SEED0: u64 = 1_000_000_001;
 
 /// CARLA Town03's main junction, relative to the repository root.
 pub const TOWN03_730: &str = "../shared/maps/carla/Town03.net.xml:730";
@@ -212,7 +239,7 @@ pub const TOWN03_730: &str = "../shared/maps/carla/Town03.net.xml:730";
 impl Default for MappoConfig {
     fn default() -> Self {
         MappoConfig {
-            episodes: 800,
+            episodes: 2400,
             envs: 32,
             threads: 2,
             gamma: 0.995,
@@ -227,6 +254,7 @@ impl Default for MappoConfig {
             max_grad_norm: 10.0,
             init_log_std: -1.6,
             min_log_std: -4.0,
+            final_log_std: Some(-3.5),
             noise_hold_steps: 1,
             value_norm: true,
             per: false,
@@ -253,6 +281,8 @@ impl Default for MappoConfig {
             checkpoint_every: 200,
             eval_every: 2,
             eval_episodes: 64,
+            select_every: 8,
+            select_episodes: 32,
         }
     }
 }
@@ -305,6 +335,15 @@ impl MappoConfig {
         if !(self.min_log_std.is_finite() && self.min_log_std <= self.init_log_std) {
             return bad("min_log_std", "must be finite and ≤ init_log_std");
         }
+        if self
+            .final_log_std
+            .is_some_and(|f| !(f.is_finite() && f >= self.min_log_std && f <= self.init_log_std))
+        {
+            return bad(
+                "final_log_std",
+                "must be finite and in [min_log_std, init_log_std]",
+            );
+        }
         if !(1..=100).contains(&self.noise_hold_steps) {
             return bad("noise_hold_steps", "must be 1 to 100");
         }
@@ -352,6 +391,12 @@ impl MappoConfig {
         }
         if self.eval_every > 0 && !(1..=100_000).contains(&self.eval_episodes) {
             return bad("eval_episodes", "must be 1 to 100000 when eval_every > 0");
+        }
+        if self.select_every > 0 && !(1..=100_000).contains(&self.select_episodes) {
+            return bad(
+                "select_episodes",
+                "must be 1 to 100000 when select_every > 0",
+            );
         }
         Ok(())
     }
@@ -1248,6 +1293,8 @@ pub struct Learner {
     pub norm: ValueNorm,
     /// Updates done.
     pub updates: usize,
+    /// Under model selection, which training point the actors are from (set at the run's end).
+    pub selected: Option<crate::online::Selected>,
     seed: u64,
 }
 
@@ -1284,6 +1331,7 @@ impl Learner {
             actor_of,
             critic,
             updates: 0,
+            selected: None,
             seed,
             cfg,
         }
@@ -1355,6 +1403,20 @@ impl Learner {
                 )
             })
             .collect()
+    }
+
+    /// With [`MappoConfig::final_log_std`] set, puts every actor's log σ where the schedule has
+    /// it at `progress` (the share of the run's episodes done before the next rollouts);
+    /// otherwise does nothing.
+    pub fn schedule_sigma(&mut self, progress: f64) {
+        if let Some(f) = self.cfg.final_log_std {
+            let p = progress.clamp(0.0, 1.0);
+            let ls = (self.cfg.init_log_std + (f - self.cfg.init_log_std) * p) as f32;
+            for a in &mut self.actors {
+                let at = a.log_std_at;
+                a.params.data[at..at + 2].fill(ls);
+            }
+        }
     }
 
     /// One MAPPO update on the rollouts of `episodes`; `progress` in `[0, 1]` anneals PER's β.
@@ -1612,9 +1674,12 @@ fn actor_step(
             d_ls[j] += g * (z[j] * z[j] - 1.0);
         }
     }
-    // The entropy bonus: −c_ent · Σ_j (log σ_j + const).
+    // The entropy bonus: −c_ent · Σ_j (log σ_j + const). A scheduled σ is not learned.
     for d in &mut d_ls {
         *d -= cfg.entropy_coef;
+        if cfg.final_log_std.is_some() {
+            *d = 0.0;
+        }
     }
     actor.backward(&b, &pass, d_mean.view(), [d_ls[0] as f32, d_ls[1] as f32]);
     actor.params.clip_grad_norm(cfg.max_grad_norm as f32);

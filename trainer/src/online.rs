@@ -70,6 +70,8 @@ pub struct OnlineRow {
     pub eval_success_rate: Option<f64>,
     /// Its mean episode reward per CAV.
     pub eval_reward: Option<f64>,
+    /// The model-selection score after this update, when scored ([`MappoConfig::select_every`]).
+    pub select_score: Option<f64>,
     /// Seconds of rollouts.
     pub rollout_s: f64,
     /// Seconds of the update.
@@ -79,14 +81,14 @@ pub struct OnlineRow {
 /// The CSV header of [`OnlineRow::csv`].
 pub const ONLINE_COLUMNS: &str = "update,episodes,map,cavs,batch_episodes,reward,success_rate,\
 collisions,off_road,timeouts,transitions,actor_loss,critic_loss,explained_variance,entropy,approx_kl,clip_frac,std,\
-actors_trained,eval_success_rate,eval_reward,rollout_s,update_s";
+actors_trained,eval_success_rate,eval_reward,select_score,rollout_s,update_s";
 
 impl OnlineRow {
     /// The row as CSV (the map name quoted).
     pub fn csv(&self) -> String {
         let s = &self.stats;
         format!(
-            "{},{},\"{}\",{},{},{:.6},{:.4},{},{},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.4},{:.5},{},{},{},{:.3},{:.3}",
+            "{},{},\"{}\",{},{},{:.6},{:.4},{},{},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.4},{:.5},{},{},{},{},{:.3},{:.3}",
             self.update,
             self.episodes,
             self.map.replace('"', "'"),
@@ -108,6 +110,7 @@ impl OnlineRow {
             s.actors_trained,
             self.eval_success_rate.map_or(String::new(), |x| format!("{x:.4}")),
             self.eval_reward.map_or(String::new(), |x| format!("{x:.6}")),
+            self.select_score.map_or(String::new(), |x| format!("{x:.4}")),
             self.rollout_s,
             self.update_s
         )
@@ -148,6 +151,56 @@ fn outcomes(rollouts: &[EpisodeRollout]) -> (f64, f64, [usize; 3]) {
     )
 }
 
+/// Which actors a run ended with under model selection ([`MappoConfig::select_every`]).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Selected {
+    /// Training episodes done when the selected actors were scored (0: the initial actors).
+    pub episodes: usize,
+    /// Their score: the deterministic policy's success rate on the validation episodes.
+    pub score: f64,
+    /// The initial actors' score.
+    pub initial_score: f64,
+    /// The last actors' score.
+    pub last_score: f64,
+}
+
+/// The model-selection score of `learner` (module docs of [`MappoConfig::select_every`]): the
+/// success rate of its deterministic policy on `select_episodes` seeds from
+/// [`crate::mappo::SELECT_SEED0`] per CAV count in `counts`, averaged over the counts, on two
+/// threads (the score does not depend on how the seeds are split).
+fn select_score(
+    learner: &Learner,
+    envs: &mut BTreeMap<usize, [Env; 2]>,
+    setup: &Setup,
+    counts: &[usize],
+) -> Result<f64, OnlineError> {
+    let n = learner.cfg.select_episodes as u64;
+    let seeds: Vec<u64> = (0..n).map(|i| crate::mappo::SELECT_SEED0 + i).collect();
+    let (a, b) = seeds.split_at(seeds.len() / 2);
+    let mut total = 0.0;
+    for &cavs in counts {
+        let pair = match envs.entry(cavs) {
+            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::btree_map::Entry::Vacant(e) => {
+                let env = Env::new(setup, cavs)?;
+                e.insert([env.clone(), env])
+            }
+        };
+        let [ea, eb] = pair;
+        let (ra, rb) = std::thread::scope(|sc| {
+            let h = sc.spawn(|| learner.evaluate(eb, b));
+            (learner.evaluate(ea, a), h.join().expect("selection thread"))
+        });
+        let ok = ra
+            .iter()
+            .chain(&rb)
+            .filter(|x| x.1 == Outcome::Success)
+            .count();
+        total += ok as f64 / n as f64;
+    }
+    Ok(total / counts.len() as f64)
+}
+
 /// Runs the online stage: `cfg.mappo.episodes` training episodes from the actors `init`
 /// (`None`: fresh ones), seeded by `seed`. `on_update` sees the learner and the log row after
 /// every update (the CLI writes its files there) and may stop the run with an error.
@@ -183,6 +236,18 @@ pub fn run_on(
     let mut evals: BTreeMap<usize, Env> = BTreeMap::new();
     let mut done = 0usize;
     let mut update = 0usize;
+    let mut counts: Vec<usize> = m.curriculum.iter().map(|s| s.cavs).collect();
+    counts.sort_unstable();
+    counts.dedup();
+    let mut select_envs: BTreeMap<usize, [Env; 2]> = BTreeMap::new();
+    let mut best: Option<(f64, usize, Vec<crate::mappo::PolicyNet>)> = None;
+    let mut initial_score = f64::NAN;
+    let mut last_score = f64::NAN;
+    if m.select_every > 0 {
+        initial_score = select_score(&learner, &mut select_envs, &setups[0], &counts)?;
+        last_score = initial_score;
+        best = Some((initial_score, 0, learner.actors.clone()));
+    }
     while done < m.episodes {
         let map = update % setups.len();
         let stage = m.stage_at(done);
@@ -204,6 +269,7 @@ pub fn run_on(
         let rollout_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
         let stats = learner.update(&rollouts, done as f64 / m.episodes as f64);
+        learner.schedule_sigma((done + count) as f64 / m.episodes as f64);
         let update_s = t1.elapsed().as_secs_f64();
         done += count;
         update += 1;
@@ -224,6 +290,18 @@ pub fn run_on(
             } else {
                 (None, None)
             };
+        let select_score = if m.select_every > 0
+            && (update.is_multiple_of(m.select_every) || done >= m.episodes)
+        {
+            let score = select_score(&learner, &mut select_envs, &setups[0], &counts)?;
+            last_score = score;
+            if best.as_ref().is_some_and(|b| score > b.0) {
+                best = Some((score, done, learner.actors.clone()));
+            }
+            Some(score)
+        } else {
+            None
+        };
         let row = OnlineRow {
             update,
             episodes: done,
@@ -238,10 +316,20 @@ pub fn run_on(
             stats,
             eval_success_rate,
             eval_reward,
+            select_score,
             rollout_s,
             update_s,
         };
         on_update(&learner, &row)?;
+    }
+    if let Some((score, episodes, actors)) = best {
+        learner.actors = actors;
+        learner.selected = Some(Selected {
+            episodes,
+            score,
+            initial_score,
+            last_score,
+        });
     }
     Ok(learner)
 }

@@ -111,6 +111,78 @@ fn a_config_without_a_loadable_map_is_refused_by_name() {
     assert!(e.to_string().contains("clip"), "{e}");
 }
 
+/// With `final_log_std`, σ follows its schedule instead of being learned: the rollouts that start
+/// after a share `p` of the run's episodes use log σ = init + (final − init) · p, and the update
+/// leaves it; an out-of-range final value is refused by name.
+#[test]
+fn a_scheduled_sigma_follows_its_schedule() {
+    let mut cfg = tiny(16, 1);
+    cfg.mappo.final_log_std = Some(-4.0);
+    let mut sigmas = Vec::new();
+    online::run(&cfg, None, 3, |_, r| {
+        // The σ of this batch's rollouts, which the update does not change.
+        sigmas.push((r.episodes - r.batch_episodes, r.stats.std));
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(sigmas.len(), 4, "16 episodes, 4 environments per update");
+    for (done, std) in sigmas {
+        let want = (-2.0 + (-4.0 + 2.0) * done as f64 / 16.0).exp();
+        assert!(
+            (std - want).abs() < 1e-6,
+            "after {done} episodes: σ {std}, want {want}"
+        );
+    }
+    cfg.mappo.final_log_std = Some(-1.0);
+    let e = online::run(&cfg, None, 1, |_, _| Ok(())).unwrap_err();
+    assert!(e.to_string().contains("final_log_std"), "{e}");
+}
+
+/// Model selection: the run ends with the actors that scored best on the validation seeds
+/// (the initial ones included), and re-scoring what it returns gives that score.
+#[test]
+fn model_selection_returns_the_best_scored_actors() {
+    let mut cfg = tiny(64, 2);
+    cfg.mappo.envs = 16;
+    cfg.mappo.eval_every = 0;
+    cfg.mappo.actor_lr = 1e-4;
+    cfg.mappo.init_log_std = -1.6;
+    cfg.mappo.select_every = 1;
+    cfg.mappo.select_episodes = 16;
+    let init = drifting_start();
+    let mut scores = Vec::new();
+    let learner = online::run(&cfg, Some(&init), 4, |_, r| {
+        scores.push(r.select_score.expect("scored every update"));
+        Ok(())
+    })
+    .unwrap();
+    let sel = learner.selected.clone().expect("selection on");
+    eprintln!(
+        "selection: initial {} then {scores:?}, selected {sel:?}",
+        sel.initial_score
+    );
+    assert!(
+        scores.iter().any(|&x| x != sel.initial_score),
+        "the scores differ, so the choice is a real one"
+    );
+    assert_eq!(sel.last_score, *scores.last().unwrap());
+    let best = scores.iter().copied().fold(sel.initial_score, f64::max);
+    assert_eq!(sel.score, best);
+    let (setups, _) = online::load_maps(&cfg).unwrap();
+    let mut env = hil_sim::env::Env::new(&setups[0], 1).unwrap();
+    let seeds: Vec<u64> = (0..16).map(|i| trainer::mappo::SELECT_SEED0 + i).collect();
+    let r = learner.evaluate(&mut env, &seeds);
+    let ok = r
+        .iter()
+        .filter(|x| x.1 == hil_sim::episode::Outcome::Success)
+        .count();
+    assert_eq!(
+        ok as f64 / 16.0,
+        sel.score,
+        "the returned actors are the selected ones"
+    );
+}
+
 mod common;
 
 /// `rsu-train online` end to end on the trivial scene, and each kind of bad input it refuses.
@@ -307,19 +379,7 @@ fn eval_on(learner: &trainer::mappo::Learner, cfg: &OnlineConfig, seeds: &[u64])
 /// time: return −0.97 → 13.32, success 0.53 → 0.97.
 #[test]
 fn a_short_run_on_the_trivial_scene_improves_the_return() {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/default");
-    let mut init = runtime::policy::read_dir(&dir).unwrap();
-    // A start that is worse in a way the scene can teach, whatever the shipped policy's
-    // quality: every actor's steering-rate output is pushed by a fixed offset before the squash,
-    // so it drifts to one side and leaves the road about half the time.
-    for f in &mut init {
-        let head = f
-            .tensors
-            .iter_mut()
-            .find(|t| t.name.as_str() == "head.bias")
-            .expect("a head bias");
-        head.data[1] += STEER_OFFSET;
-    }
+    let init = drifting_start();
     let mut cfg = tiny(LEARN_EPISODES, 2);
     cfg.mappo.envs = 16;
     cfg.mappo.eval_every = 0;
@@ -337,6 +397,23 @@ fn a_short_run_on_the_trivial_scene_improves_the_return() {
     );
     assert!(r1 > r0 + 5.0, "return {r0:.2} -> {r1:.2}");
     assert!(s1 > s0 + 0.2, "success {s0:.2} -> {s1:.2}");
+}
+
+/// The shipped policy made worse in a way the trivial scene can teach, whatever its quality:
+/// every actor's steering-rate output is pushed by a fixed offset before the squash, so it
+/// drifts to one side and leaves the road about half the time.
+fn drifting_start() -> [weights::WeightFile; 3] {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/default");
+    let mut init = runtime::policy::read_dir(&dir).unwrap();
+    for f in &mut init {
+        let head = f
+            .tensors
+            .iter_mut()
+            .find(|t| t.name.as_str() == "head.bias")
+            .expect("a head bias");
+        head.data[1] += STEER_OFFSET;
+    }
+    init
 }
 
 const LEARN_EPISODES: usize = 160;

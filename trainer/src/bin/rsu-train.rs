@@ -606,7 +606,7 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
         }
         write_online_log(&a.out, &rows)?;
         let line = format!(
-            "online [{}/{total} episodes] {} · {} CAV · reward {:.2} · success {:.0} %{} · kl {:.4} · σ {:.3} · {:.0} s",
+            "online [{}/{total} episodes] {} · {} CAV · reward {:.2} · success {:.0} %{}{} · kl {:.4} · σ {:.3} · {:.0} s",
             row.episodes,
             row.map,
             row.cavs,
@@ -614,6 +614,8 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
             100.0 * row.success_rate,
             row.eval_success_rate
                 .map_or(String::new(), |x| format!(" (deterministic {:.0} %)", 100.0 * x)),
+            row.select_score
+                .map_or(String::new(), |x| format!(" · selection score {:.0} %", 100.0 * x)),
             row.stats.approx_kl,
             row.stats.std,
             started.elapsed().as_secs_f64()
@@ -649,6 +651,7 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
         "maps_left_out": warnings,
         "last_tenth_episodes": tail_eps,
         "last_tenth_success_rate": tail_success,
+        "selected": learner.selected,
         "seconds_total": offline::seconds_since(started),
     });
     let json = serde_json::to_string_pretty(&summary)?;
