@@ -373,10 +373,10 @@ fn eval_on(learner: &trainer::mappo::Learner, cfg: &OnlineConfig, seeds: &[u64])
 
 /// A real learning test: 160 episodes of MAPPO on the trivial scene (cross4, no other road
 /// user, 1 CAV), from the shipped policy with its steering output offset by [`STEER_OFFSET`]
-/// (which then drives the empty junction only about half the time), must raise the
+/// (which then drives the empty junction only a third to a half of the time), must raise the
 /// deterministic policy's mean return on 32 held-out seeds by at least 5 (a success is worth
 /// +10, leaving the road −20) and its success rate by at least 20 points. Measured at commit
-/// time: return −0.97 → 13.32, success 0.53 → 0.97.
+/// time (session 7 weights): return −7.51 → 2.60, success 0.31 → 0.62.
 #[test]
 fn a_short_run_on_the_trivial_scene_improves_the_return() {
     let init = drifting_start();
