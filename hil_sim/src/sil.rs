@@ -59,6 +59,29 @@ impl InProcess {
     pub fn load(map: &Map, dir: &Path, safety: bool) -> anyhow::Result<InProcess> {
         let policies = runtime::policy::load_dir(dir)
             .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+        InProcess::with_policies(map, policies, safety)
+    }
+
+    /// The core for `map` with role policies from weight files in memory (left, straight,
+    /// right), as a trainer has them.
+    pub fn from_files(
+        map: &Map,
+        files: &[weights::WeightFile; 3],
+        safety: bool,
+    ) -> anyhow::Result<InProcess> {
+        let make = |f: &weights::WeightFile| {
+            runtime::policy::Policy::new(f)
+                .map_err(|e| anyhow::anyhow!("{} policy: {e}", f.header.role.name()))
+        };
+        let policies = [make(&files[0])?, make(&files[1])?, make(&files[2])?];
+        InProcess::with_policies(map, policies, safety)
+    }
+
+    fn with_policies(
+        map: &Map,
+        policies: [runtime::policy::Policy; 3],
+        safety: bool,
+    ) -> anyhow::Result<InProcess> {
         let core = Core::new(map.route_map()?, policies)
             .map_err(|e| anyhow::anyhow!("{e}"))?
             .with_safety(SafetyConfig {

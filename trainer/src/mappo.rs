@@ -220,8 +220,9 @@ pub struct MappoConfig {
     /// hashed and do not repeat them).
     pub eval_episodes: usize,
     /// Model selection: before the first update, every this many updates and after the last,
-    /// the deterministic policy is scored on validation episodes (seeds from
-    /// [`SELECT_SEED0`], disjoint from evaluation's and training's) and the run ends with the
+    /// the exported policies are scored on the deployed code path (the runtime in-process with
+    /// its safety filter, as `rsu-train eval`) over validation episodes (seeds from
+    /// [`SELECT_SEED0`], disjoint from evaluation's and training's), and the run ends with the
     /// best-scoring actors — the initial ones among them, so fine-tuning that does not help
     /// leaves the pre-trained policy. 0: off, the run ends with the last actors.
     pub select_every: usize,
@@ -282,7 +283,7 @@ impl Default for MappoConfig {
             eval_every: 2,
             eval_episodes: 64,
             select_every: 8,
-            select_episodes: 32,
+            select_episodes: 100,
         }
     }
 }

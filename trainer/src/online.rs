@@ -164,37 +164,26 @@ pub struct Selected {
     pub last_score: f64,
 }
 
-/// The model-selection score of `learner` (module docs of [`MappoConfig::select_every`]): the
-/// success rate of its deterministic policy on `select_episodes` seeds from
+/// The model-selection score of `learner` ([`MappoConfig::select_every`]): the success rate
+/// of its exported policies on the deployed code path — the runtime in-process with its safety
+/// filter, as `rsu-train eval` runs them — over `select_episodes` seeds from
 /// [`crate::mappo::SELECT_SEED0`] per CAV count in `counts`, averaged over the counts, on two
 /// threads (the score does not depend on how the seeds are split).
-fn select_score(
-    learner: &Learner,
-    envs: &mut BTreeMap<usize, [Env; 2]>,
-    setup: &Setup,
-    counts: &[usize],
-) -> Result<f64, OnlineError> {
+fn select_score(learner: &Learner, setup: &Setup, counts: &[usize]) -> anyhow::Result<f64> {
+    let files = learner.export();
+    let make = || -> anyhow::Result<Box<dyn hil_sim::controllers::Controller + Send>> {
+        Ok(Box::new(hil_sim::sil::InProcess::from_files(
+            &setup.map, &files, true,
+        )?))
+    };
     let n = learner.cfg.select_episodes as u64;
-    let seeds: Vec<u64> = (0..n).map(|i| crate::mappo::SELECT_SEED0 + i).collect();
-    let (a, b) = seeds.split_at(seeds.len() / 2);
     let mut total = 0.0;
     for &cavs in counts {
-        let pair = match envs.entry(cavs) {
-            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
-            std::collections::btree_map::Entry::Vacant(e) => {
-                let env = Env::new(setup, cavs)?;
-                e.insert([env.clone(), env])
-            }
-        };
-        let [ea, eb] = pair;
-        let (ra, rb) = std::thread::scope(|sc| {
-            let h = sc.spawn(|| learner.evaluate(eb, b));
-            (learner.evaluate(ea, a), h.join().expect("selection thread"))
-        });
-        let ok = ra
+        let results =
+            hil_sim::episode::run_many(setup, make, cavs, n, crate::mappo::SELECT_SEED0, 2, false)?;
+        let ok = results
             .iter()
-            .chain(&rb)
-            .filter(|x| x.1 == Outcome::Success)
+            .filter(|r| r.outcome == Outcome::Success)
             .count();
         total += ok as f64 / n as f64;
     }
@@ -239,12 +228,11 @@ pub fn run_on(
     let mut counts: Vec<usize> = m.curriculum.iter().map(|s| s.cavs).collect();
     counts.sort_unstable();
     counts.dedup();
-    let mut select_envs: BTreeMap<usize, [Env; 2]> = BTreeMap::new();
     let mut best: Option<(f64, usize, Vec<crate::mappo::PolicyNet>)> = None;
     let mut initial_score = f64::NAN;
     let mut last_score = f64::NAN;
     if m.select_every > 0 {
-        initial_score = select_score(&learner, &mut select_envs, &setups[0], &counts)?;
+        initial_score = select_score(&learner, &setups[0], &counts)?;
         last_score = initial_score;
         best = Some((initial_score, 0, learner.actors.clone()));
     }
@@ -293,7 +281,7 @@ pub fn run_on(
         let select_score = if m.select_every > 0
             && (update.is_multiple_of(m.select_every) || done >= m.episodes)
         {
-            let score = select_score(&learner, &mut select_envs, &setups[0], &counts)?;
+            let score = select_score(&learner, &setups[0], &counts)?;
             last_score = score;
             if best.as_ref().is_some_and(|b| score > b.0) {
                 best = Some((score, done, learner.actors.clone()));

@@ -139,13 +139,15 @@ fn a_scheduled_sigma_follows_its_schedule() {
 }
 
 /// Model selection: the run ends with the actors that scored best on the validation seeds
-/// (the initial ones included), and re-scoring what it returns gives that score.
+/// (the initial ones included), and re-scoring what it returns with `rsu-train eval`'s code
+/// gives that score.
 #[test]
 fn model_selection_returns_the_best_scored_actors() {
     let mut cfg = tiny(64, 2);
     cfg.mappo.envs = 16;
     cfg.mappo.eval_every = 0;
-    cfg.mappo.actor_lr = 1e-4;
+    // Large steps, so that the deployed policy's score moves from update to update.
+    cfg.mappo.actor_lr = 1e-3;
     cfg.mappo.init_log_std = -1.6;
     cfg.mappo.select_every = 1;
     cfg.mappo.select_episodes = 16;
@@ -168,16 +170,24 @@ fn model_selection_returns_the_best_scored_actors() {
     assert_eq!(sel.last_score, *scores.last().unwrap());
     let best = scores.iter().copied().fold(sel.initial_score, f64::max);
     assert_eq!(sel.score, best);
-    let (setups, _) = online::load_maps(&cfg).unwrap();
-    let mut env = hil_sim::env::Env::new(&setups[0], 1).unwrap();
-    let seeds: Vec<u64> = (0..16).map(|i| trainer::mappo::SELECT_SEED0 + i).collect();
-    let r = learner.evaluate(&mut env, &seeds);
-    let ok = r
-        .iter()
-        .filter(|x| x.1 == hil_sim::episode::Outcome::Success)
-        .count();
+    // Re-scored by `rsu-train eval`'s code (the deployed path, safety filter on).
+    let dir = common::scratch("selection");
+    runtime::policy::write_dir(&dir.join("w"), &learner.export()).unwrap();
+    std::fs::write(
+        dir.join("sim.json"),
+        serde_json::to_string(&cfg.sim).unwrap(),
+    )
+    .unwrap();
+    let summary = trainer::eval::evaluate(&trainer::eval::EvalOptions {
+        episodes: 16,
+        seed: trainer::mappo::SELECT_SEED0,
+        config: Some(dir.join("sim.json")),
+        ..trainer::eval::EvalOptions::new(dir.join("w"))
+    })
+    .unwrap();
+    let ok = 16.0 * (1.0 - summary["failure_rate"].as_f64().unwrap());
     assert_eq!(
-        ok as f64 / 16.0,
+        ok.round() / 16.0,
         sel.score,
         "the returned actors are the selected ones"
     );
@@ -383,6 +393,10 @@ fn a_short_run_on_the_trivial_scene_improves_the_return() {
     let mut cfg = tiny(LEARN_EPISODES, 2);
     cfg.mappo.envs = 16;
     cfg.mappo.eval_every = 0;
+    // The update's learning, on the training environment's path; model selection (scored on
+    // the deployed path, its own test above) would hand back the start whenever that path has
+    // not improved yet.
+    cfg.mappo.select_every = 0;
     cfg.mappo.actor_lr = 1e-4;
     cfg.mappo.init_log_std = -1.6;
     let seeds: Vec<u64> = (10_001..10_033).collect();
