@@ -175,3 +175,51 @@ fn a_timeout_is_charged_only_to_the_cavs_that_ran_out_of_time() {
         "some timeout found one CAV out of time and another not"
     );
 }
+
+/// Actions travel the deployed V2I channel: at the default 50 ms downlink an action takes effect
+/// one step later, with no latency at once, and a CAV that hears nothing for longer than the
+/// watchdog time brakes.
+#[test]
+fn actions_reach_the_cav_over_the_v2i_channel() {
+    let accel_after = |cfg: SimConfig, actions: &[[f32; 2]]| -> Vec<f64> {
+        let setup = Setup::new(map::load("cross4").unwrap(), cfg);
+        let mut env = Env::new(&setup, 1).unwrap();
+        assert!(
+            env.reset(3).active[0],
+            "the CAV is in the frame after reset"
+        );
+        actions
+            .iter()
+            .map(|a| {
+                env.step(std::slice::from_ref(a));
+                env.world().cav_vehicle(0).unwrap().k.accel
+            })
+            .collect()
+    };
+    let a = [[2.0f32, 0.0], [1.0, 0.0], [0.5, 0.0]];
+    let mut lossless = SimConfig::default();
+    lossless.v2i.loss = 0.0;
+    let delayed = accel_after(lossless.clone(), &a);
+    let close = |a: &[f64], b: &[f64]| {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-9)
+    };
+    assert!(
+        close(&delayed, &[0.0, 2.0, 1.0]),
+        "one step late, nothing before the first: {delayed:?}"
+    );
+    let mut now = SimConfig::default();
+    now.v2i.uplink_latency_ms = 0.0;
+    now.v2i.downlink_latency_ms = 0.0;
+    now.v2i.loss = 0.0;
+    let at_once = accel_after(now, &a);
+    assert!(
+        close(&at_once, &[2.0, 1.0, 0.5]),
+        "no latency, at once: {at_once:?}"
+    );
+    // One command, then silence: held for the watchdog's 0.5 s, then its 4 m/s² stop.
+    let mut quiet = vec![[1.0f32, 0.0]];
+    quiet.extend([[f32::NAN, 0.0]; 7]);
+    let held = accel_after(lossless, &quiet);
+    assert!(close(&held[1..6], &[1.0; 5]), "{held:?}");
+    assert!(close(&held[7..], &[-4.0]), "{held:?}");
+}

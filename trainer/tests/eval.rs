@@ -54,11 +54,18 @@ fn untimed(mut v: serde_json::Value) -> String {
 
 #[test]
 fn one_two_and_three_threads_give_the_same_summary_timing_aside() {
-    // On these seeds every outcome occurs, and travel times and TTCs are finite.
+    // On these seeds, with a 9 s time limit, every outcome occurs (seed 3 a collision, 14 a
+    // success, timeouts and departures from the road among the others), and travel times and
+    // TTCs are finite.
     let w = constant_weights("eval-threads", 1.0);
+    let cfg = w.join("short.json");
+    std::fs::write(&cfg, r#"{"scenario": {"timeout_s": 9.0}}"#).unwrap();
     let run = |threads| {
         evaluate(&EvalOptions {
             threads,
+            seed: 3,
+            episodes: 13,
+            config: Some(cfg.clone()),
             ..opts(&w)
         })
         .unwrap()
@@ -79,7 +86,7 @@ fn one_two_and_three_threads_give_the_same_summary_timing_aside() {
     ] {
         assert!(one.get(key).is_some(), "missing {key}: {one}");
     }
-    assert_eq!(one["episodes"], 7);
+    assert_eq!(one["episodes"], 13);
     assert_eq!(one["command"], "eval");
     for key in ["mean_travel_time_s", "min_ttc_p5", "median_min_ttc_s"] {
         assert!(one[key].is_f64(), "{key}: {one}");
@@ -88,7 +95,7 @@ fn one_two_and_three_threads_give_the_same_summary_timing_aside() {
         assert!(one["failure_kinds"][key].as_u64() > Some(0), "{key}: {one}");
     }
     let one = untimed(one);
-    // 7 episodes over 2 and 3 threads: shares of unequal length.
+    // 13 episodes over 2 and 3 threads: shares of unequal length.
     assert_eq!(one, untimed(run(2)), "1 vs 2 threads");
     assert_eq!(one, untimed(run(3)), "1 vs 3 threads");
 }

@@ -381,12 +381,14 @@ fn eval_on(learner: &trainer::mappo::Learner, cfg: &OnlineConfig, seeds: &[u64])
     (r.iter().map(|x| x.0).sum::<f64>() / n, ok / n)
 }
 
-/// A real learning test: 160 episodes of MAPPO on the trivial scene (cross4, no other road
+/// A real learning test: 480 episodes of MAPPO on the trivial scene (cross4, no other road
 /// user, 1 CAV), from the shipped policy with its steering output offset by [`STEER_OFFSET`]
 /// (which then drives the empty junction only a third to a half of the time), must raise the
 /// deterministic policy's mean return on 32 held-out seeds by at least 5 (a success is worth
 /// +10, leaving the road −20) and its success rate by at least 20 points. Measured at commit
-/// time (session 7 weights): return −7.51 → 2.60, success 0.31 → 0.62.
+/// time (session 7 weights, actions over the V2I channel): return −9.03 → 10.58, success 0.28 →
+/// 0.88. (With actions applied at once, 160 episodes were enough; the channel's one step of
+/// delay makes the drift slower to unlearn.)
 #[test]
 fn a_short_run_on_the_trivial_scene_improves_the_return() {
     let init = drifting_start();
@@ -430,6 +432,6 @@ fn drifting_start() -> [weights::WeightFile; 3] {
     init
 }
 
-const LEARN_EPISODES: usize = 160;
+const LEARN_EPISODES: usize = 480;
 /// The offset on the steering rate's pre-squash output of the learning test's start.
 const STEER_OFFSET: f32 = 0.1;
