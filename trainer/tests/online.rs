@@ -143,18 +143,18 @@ fn a_scheduled_sigma_follows_its_schedule() {
 /// gives that score.
 #[test]
 fn model_selection_returns_the_best_scored_actors() {
-    let mut cfg = tiny(64, 2);
+    // The learning test's run (below), shorter: the deployed score moves over it.
+    let mut cfg = tiny(256, 2);
     cfg.mappo.envs = 16;
     cfg.mappo.eval_every = 0;
-    // Large steps, so that the deployed policy's score moves from update to update.
-    cfg.mappo.actor_lr = 1e-3;
+    cfg.mappo.actor_lr = 1e-4;
     cfg.mappo.init_log_std = -1.6;
-    cfg.mappo.select_every = 1;
-    cfg.mappo.select_episodes = 16;
+    cfg.mappo.select_every = 4;
+    cfg.mappo.select_episodes = 32;
     let init = drifting_start();
     let mut scores = Vec::new();
     let learner = online::run(&cfg, Some(&init), 4, |_, r| {
-        scores.push(r.select_score.expect("scored every update"));
+        scores.extend(r.select_score);
         Ok(())
     })
     .unwrap();
@@ -179,15 +179,15 @@ fn model_selection_returns_the_best_scored_actors() {
     )
     .unwrap();
     let summary = trainer::eval::evaluate(&trainer::eval::EvalOptions {
-        episodes: 16,
+        episodes: 32,
         seed: trainer::mappo::SELECT_SEED0,
         config: Some(dir.join("sim.json")),
         ..trainer::eval::EvalOptions::new(dir.join("w"))
     })
     .unwrap();
-    let ok = 16.0 * (1.0 - summary["failure_rate"].as_f64().unwrap());
+    let ok = 32.0 * (1.0 - summary["failure_rate"].as_f64().unwrap());
     assert_eq!(
-        ok.round() / 16.0,
+        ok.round() / 32.0,
         sel.score,
         "the returned actors are the selected ones"
     );
@@ -386,8 +386,8 @@ fn eval_on(learner: &trainer::mappo::Learner, cfg: &OnlineConfig, seeds: &[u64])
 /// (which then drives the empty junction only a third to a half of the time), must raise the
 /// deterministic policy's mean return on 32 held-out seeds by at least 5 (a success is worth
 /// +10, leaving the road −20) and its success rate by at least 20 points. Measured at commit
-/// time (session 7 weights, actions over the V2I channel): return −9.03 → 10.58, success 0.28 →
-/// 0.88. (With actions applied at once, 160 episodes were enough; the channel's one step of
+/// time (session 7 weights, actions over the V2I channel): return −8.17 → 13.03, success 0.28 →
+/// 0.97; on the deployed path (`rsu-train eval`, 100 seeds from 10,001) failures 69 % → 10 %. (With actions applied at once, 160 episodes were enough; the channel's one step of
 /// delay makes the drift slower to unlearn.)
 #[test]
 fn a_short_run_on_the_trivial_scene_improves_the_return() {
