@@ -5,7 +5,7 @@
 //! One [`Env`] is one episode of the plant exactly as [`crate::episode::run`] schedules it
 //! (background traffic, pedestrians, warm-up, timed conflict), except that the CAVs are driven by
 //! the actions given to [`Env::step`]: `[acceleration m/s², steering rate rad/s]` per CAV slot,
-//! sent over the same V2I channel as the deployed RSU's commands ([`crate::v2i`], configured by
+//! sent over the same V2I link as the deployed RSU's commands ([`crate::v2i::Link`], configured by
 //! `v2i`: latency rounded up to whole steps, loss, the CAV's watchdog). So an action takes effect
 //! one step later at the default 50 ms, each CAV applies the newest command it has, and the
 //! steering angle in the observation comes from the CAV's self-report, which is one uplink
@@ -39,14 +39,14 @@ use std::sync::Arc;
 
 use runtime::geometry::RouteMap;
 use runtime::obs::{self, Observation};
-use runtime::wire::{BevFrame, CavReport};
+use runtime::wire::BevFrame;
 
 use crate::episode::{sub_seed, Outcome, Setup};
 use crate::map::MapError;
 use crate::reward::{self, CavStepInfo};
 use crate::scenario;
 use crate::sensors::Bev;
-use crate::v2i::{CavReceiver, Channel};
+use crate::v2i::Link;
 use crate::world::{Driver, World};
 
 /// What happened in one environment's step.
@@ -87,35 +87,7 @@ pub struct Env {
     horizon: f64,
     done: bool,
     last: EnvStep,
-    v2i: V2i,
-}
-
-/// The V2I state of one episode, as [`crate::episode::run`] keeps it.
-#[derive(Clone, Debug)]
-struct V2i {
-    uplink: Channel<CavReport>,
-    downlink: Channel<(usize, u64, [f64; 2])>,
-    receivers: Vec<Option<CavReceiver>>,
-    reports: Vec<Option<CavReport>>,
-    seq: u64,
-}
-
-impl V2i {
-    fn new(cfg: &crate::config::SimConfig, cavs: usize, seed: u64) -> V2i {
-        let v = &cfg.v2i;
-        V2i {
-            uplink: Channel::new(v.uplink_latency_ms / 1e3, cfg.dt, v.loss, sub_seed(seed, 3)),
-            downlink: Channel::new(
-                v.downlink_latency_ms / 1e3,
-                cfg.dt,
-                v.loss,
-                sub_seed(seed, 5),
-            ),
-            receivers: vec![None; cavs],
-            reports: vec![None; cavs],
-            seq: 0,
-        }
-    }
+    link: Link,
 }
 
 /// Why an environment cannot be made.
@@ -162,7 +134,7 @@ impl Env {
                 done: true,
                 info: StepInfo::default(),
             },
-            v2i: V2i::new(&setup.cfg, cavs, 0),
+            link: Link::new(&setup.cfg, cavs, 0),
         })
     }
 
@@ -196,7 +168,7 @@ impl Env {
         );
         self.world.load_schedule(sched);
         self.bev = Bev::new(sub_seed(seed, 2));
-        self.v2i = V2i::new(cfg, self.cavs, seed);
+        self.link = Link::new(cfg, self.cavs, seed);
         self.done = false;
         let idle = vec![[0.0f64, 0.0]; self.cavs];
         while (0..self.cavs).all(|n| self.world.cav_vehicle(n).is_none())
@@ -222,25 +194,21 @@ impl Env {
         // Downlink: the active slots' actions (a missing or non-finite one is not sent, as the
         // RSU sends no command it does not have); each CAV on the map applies the newest
         // command it has received, or its watchdog's stop.
-        let step = self.world.steps;
-        let t = self.world.t;
-        for n in (0..self.cavs).filter(|&n| self.last.active[n]) {
-            let a = actions.get(n).map(|a| [f64::from(a[0]), f64::from(a[1])]);
-            if let Some(a) = a.filter(|a| a.iter().all(|v| v.is_finite())) {
-                self.v2i.seq += 1;
-                self.v2i.downlink.send(step, (n, self.v2i.seq, a));
-            }
-        }
-        let receivers = &mut self.v2i.receivers;
-        self.v2i.downlink.receive(step, |(n, seq, c)| {
-            if let Some(Some(r)) = receivers.get_mut(n) {
-                r.deliver(seq, c, t);
-            }
-        });
+        let (step, t) = (self.world.steps, self.world.t);
+        let active = &self.last.active;
+        self.link.downlink(
+            step,
+            t,
+            (0..self.cavs).filter(|&n| active[n]).filter_map(|n| {
+                actions
+                    .get(n)
+                    .map(|a| (n, [f64::from(a[0]), f64::from(a[1])]))
+            }),
+        );
         let controls: Vec<[f64; 2]> = (0..self.cavs)
-            .map(|n| match receivers[n].as_mut() {
-                Some(r) if self.world.cav_vehicle(n).is_some() => r.control(t),
-                _ => [0.0, 0.0],
+            .map(|n| match self.world.cav_vehicle(n) {
+                Some(_) => self.link.control(n, t).unwrap_or([0.0, 0.0]),
+                None => [0.0, 0.0],
             })
             .collect();
         let was_through: Vec<bool> = self
@@ -273,57 +241,9 @@ impl Env {
         &self.last
     }
 
-    /// Uplink: every CAV on the map sends its report (and starts listening for commands); the
-    /// RSU holds the newest report that has arrived from each. Returns the held reports of the
-    /// CAVs still on the map and not yet through, as the frame carries them.
-    fn reports(&mut self) -> Vec<CavReport> {
-        let map = &self.setup.map;
-        let (step, t) = (self.world.steps, self.world.t);
-        let v2 = &self.setup.cfg.v2i;
-        for n in 0..self.cavs {
-            let Some(v) = self.world.cav_vehicle(n) else {
-                continue;
-            };
-            let m = &map.movements[v.movement];
-            self.v2i.uplink.send(
-                step,
-                CavReport {
-                    cav_id: n as u32,
-                    object_id: v.id,
-                    route_entry: m.entry,
-                    route_exit: m.exit,
-                    role: m.turn.role() as u8,
-                    reserved: 0,
-                    steering: v.k.steer as f32,
-                },
-            );
-            let rx = &mut self.v2i.receivers[n];
-            if rx.is_none() {
-                *rx = Some(CavReceiver::new(
-                    v2.watchdog_ms / 1e3,
-                    v2.watchdog_brake_mps2,
-                    t,
-                ));
-            }
-        }
-        let held = &mut self.v2i.reports;
-        self.v2i.uplink.receive(step, |r| {
-            if let Some(slot) = held.get_mut(r.cav_id as usize) {
-                *slot = Some(r);
-            }
-        });
-        (0..self.cavs)
-            .filter_map(|n| {
-                self.v2i.reports[n].filter(|_| {
-                    self.world.cav_vehicle(n).is_some() && self.world.cavs[n].exited_at.is_none()
-                })
-            })
-            .collect()
-    }
-
     /// Builds every active CAV's observation from a fresh BEV frame.
     fn observe(&mut self, outcome: Option<Outcome>) {
-        let reports = self.reports();
+        let reports = self.link.uplink(&self.world, &self.setup.cfg);
         self.bev.frame(&self.world, &reports, &mut self.frame);
         let out = &mut self.last;
         out.obs.iter_mut().for_each(|o| *o = Observation::ZERO);

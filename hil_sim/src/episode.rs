@@ -30,7 +30,7 @@ use std::io::IsTerminal;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
-use runtime::wire::{BevFrame, CavReport};
+use runtime::wire::BevFrame;
 
 use crate::config::SimConfig;
 use crate::controllers::{CavInput, Controller, Placement, Sensing};
@@ -39,7 +39,7 @@ use crate::record::{AgentKind, Recording};
 use crate::scenario;
 use crate::sensors::{self, Bev, Perceived};
 use crate::stats;
-use crate::v2i::{CavReceiver, Channel};
+use crate::v2i::Link;
 use crate::world::{MovementInfo, World};
 
 /// How an episode ended.
@@ -199,13 +199,7 @@ pub fn run_inspect(
         world.record();
     }
     let mut bev = Bev::new(sub_seed(seed, 2));
-    let v2 = &cfg.v2i;
-    let mut uplink: Channel<CavReport> =
-        Channel::new(v2.uplink_latency_ms / 1e3, dt, v2.loss, sub_seed(seed, 3));
-    let mut downlink: Channel<(usize, u64, [f64; 2])> =
-        Channel::new(v2.downlink_latency_ms / 1e3, dt, v2.loss, sub_seed(seed, 5));
-    let mut receivers: Vec<Option<CavReceiver>> = vec![None; cavs];
-    let mut reports: Vec<Option<CavReport>> = vec![None; cavs];
+    let mut link = Link::new(cfg, cavs, seed);
     let mut seen: Vec<HashMap<u32, f64>> = vec![HashMap::new(); cavs];
     controller.reset(map);
     let mut frame = BevFrame::EMPTY;
@@ -214,48 +208,13 @@ pub fn run_inspect(
     let mut controls = vec![[-2.5f64, 0.0]; cavs];
     let mut hidden_at_decision = false;
     let mut decided = false;
-    let mut cmd_seq = 0u64;
     let rsu = controller.placement() == Placement::Rsu;
     let use_bev = controller.sensing() == Sensing::Bev;
     let outcome = loop {
         let step = world.steps;
         let t = world.t;
-        // Uplink: reports of the CAVs on the map.
-        for (n, rx) in receivers.iter_mut().enumerate() {
-            if let Some(v) = world.cav_vehicle(n) {
-                let m = &map.movements[v.movement];
-                uplink.send(
-                    step,
-                    CavReport {
-                        cav_id: n as u32,
-                        object_id: v.id,
-                        route_entry: m.entry,
-                        route_exit: m.exit,
-                        role: m.turn.role() as u8,
-                        reserved: 0,
-                        steering: v.k.steer as f32,
-                    },
-                );
-                if rx.is_none() {
-                    *rx = Some(CavReceiver::new(
-                        v2.watchdog_ms / 1e3,
-                        v2.watchdog_brake_mps2,
-                        t,
-                    ));
-                }
-            }
-        }
-        uplink.receive(step, |r| {
-            if let Some(slot) = reports.get_mut(r.cav_id as usize) {
-                *slot = Some(r);
-            }
-        });
-        let live: Vec<CavReport> = (0..cavs)
-            .filter_map(|n| {
-                reports[n]
-                    .filter(|_| world.cav_vehicle(n).is_some() && world.cavs[n].exited_at.is_none())
-            })
-            .collect();
+        // Uplink: reports of the CAVs on the map; the frame carries those that have arrived.
+        let live = link.uplink(&world, cfg);
         if use_bev {
             bev.frame(&world, &live, &mut frame);
             controller.bev_frame(&frame);
@@ -336,20 +295,10 @@ pub fn run_inspect(
                 controls[n] = cmds[n];
             }
         } else {
+            link.downlink(step, t, active.iter().map(|&n| (n, cmds[n])));
             for &n in &active {
-                if cmds[n].iter().all(|v| v.is_finite()) {
-                    cmd_seq += 1;
-                    downlink.send(step, (n, cmd_seq, cmds[n]));
-                }
-            }
-            downlink.receive(step, |(n, seq, c)| {
-                if let Some(Some(r)) = receivers.get_mut(n) {
-                    r.deliver(seq, c, t);
-                }
-            });
-            for &n in &active {
-                if let Some(r) = receivers[n].as_mut() {
-                    controls[n] = r.control(t);
+                if let Some(c) = link.control(n, t) {
+                    controls[n] = c;
                 }
             }
         }
@@ -463,8 +412,8 @@ pub fn run_inspect(
         vehicle_steps: world.vehicle_steps,
         timed_conflict: timed,
         hidden_conflict_at_decision: hidden_at_decision,
-        watchdog_steps: receivers.iter().flatten().map(|r| r.watchdog_steps).sum(),
-        v2i_lost: uplink.lost + downlink.lost,
+        watchdog_steps: link.watchdog_steps(),
+        v2i_lost: link.lost(),
     };
     inspect(&world);
     let rec = record.then(|| Recording {

@@ -1,9 +1,15 @@
 //! The V2I channel: messages delayed by a whole number of steps and lost with a probability, and
-//! the CAV side of the downlink (newest command wins, watchdog stop).
+//! the CAV side of the downlink (newest command wins, watchdog stop); [`Link`] puts both
+//! directions and every CAV's receiver together for one episode.
 
 use std::collections::VecDeque;
 
 use runtime::rng::Rng;
+use runtime::wire::CavReport;
+
+use crate::config::SimConfig;
+use crate::episode::sub_seed;
+use crate::world::World;
 
 /// One direction of the channel.
 #[derive(Clone, Debug)]
@@ -104,6 +110,124 @@ impl CavReceiver {
     /// Whether the watchdog is braking at time `t`.
     pub fn watchdog_active(&self, t: f64) -> bool {
         t - self.last_rx_t > self.watchdog_s + 1e-9
+    }
+}
+
+/// One episode's V2I link: the uplink of the CAVs' self-reports, the downlink of the RSU's
+/// commands, and each CAV's receiver. The episode runner and the RL interface each keep one, so
+/// a policy meets the same channel in training as when deployed.
+#[derive(Clone, Debug)]
+pub struct Link {
+    uplink: Channel<CavReport>,
+    downlink: Channel<(usize, u64, [f64; 2])>,
+    receivers: Vec<Option<CavReceiver>>,
+    reports: Vec<Option<CavReport>>,
+    seq: u64,
+}
+
+impl Link {
+    /// The link of episode `seed` with `cavs` CAV slots, configured by `cfg.v2i`.
+    pub fn new(cfg: &SimConfig, cavs: usize, seed: u64) -> Link {
+        let v = &cfg.v2i;
+        Link {
+            uplink: Channel::new(v.uplink_latency_ms / 1e3, cfg.dt, v.loss, sub_seed(seed, 3)),
+            downlink: Channel::new(
+                v.downlink_latency_ms / 1e3,
+                cfg.dt,
+                v.loss,
+                sub_seed(seed, 5),
+            ),
+            receivers: vec![None; cavs],
+            reports: vec![None; cavs],
+            seq: 0,
+        }
+    }
+
+    /// The uplink at the world's current step: every CAV on the map sends its self-report
+    /// (and starts listening for commands, watchdog and braking from `cfg.v2i`); the RSU keeps
+    /// the newest report that has arrived from each. Returns the kept reports of the CAVs that
+    /// are on the map and not yet through, in slot order — what the RSU's frame carries.
+    pub fn uplink(&mut self, world: &World, cfg: &SimConfig) -> Vec<CavReport> {
+        let (step, t) = (world.steps, world.t);
+        for (n, rx) in self.receivers.iter_mut().enumerate() {
+            let Some(v) = world.cav_vehicle(n) else {
+                continue;
+            };
+            let m = &world.map.movements[v.movement];
+            self.uplink.send(
+                step,
+                CavReport {
+                    cav_id: n as u32,
+                    object_id: v.id,
+                    route_entry: m.entry,
+                    route_exit: m.exit,
+                    role: m.turn.role() as u8,
+                    reserved: 0,
+                    steering: v.k.steer as f32,
+                },
+            );
+            if rx.is_none() {
+                *rx = Some(CavReceiver::new(
+                    cfg.v2i.watchdog_ms / 1e3,
+                    cfg.v2i.watchdog_brake_mps2,
+                    t,
+                ));
+            }
+        }
+        let held = &mut self.reports;
+        self.uplink.receive(step, |r| {
+            if let Some(slot) = held.get_mut(r.cav_id as usize) {
+                *slot = Some(r);
+            }
+        });
+        (0..self.receivers.len())
+            .filter_map(|n| {
+                self.reports[n]
+                    .filter(|_| world.cav_vehicle(n).is_some() && world.cavs[n].exited_at.is_none())
+            })
+            .collect()
+    }
+
+    /// The downlink at step `step` (time `t`): sends each `(slot, command)` whose values are
+    /// finite (the RSU sends no command it does not have), then delivers every command due.
+    pub fn downlink(
+        &mut self,
+        step: u64,
+        t: f64,
+        commands: impl IntoIterator<Item = (usize, [f64; 2])>,
+    ) {
+        for (n, c) in commands {
+            if c.iter().all(|v| v.is_finite()) {
+                self.seq += 1;
+                self.downlink.send(step, (n, self.seq, c));
+            }
+        }
+        let receivers = &mut self.receivers;
+        self.downlink.receive(step, |(n, seq, c)| {
+            if let Some(Some(r)) = receivers.get_mut(n) {
+                r.deliver(seq, c, t);
+            }
+        });
+    }
+
+    /// The control CAV slot `n` applies at time `t` ([`CavReceiver::control`]); `None` before
+    /// it has a receiver (it has not been on the map yet).
+    pub fn control(&mut self, n: usize, t: f64) -> Option<[f64; 2]> {
+        Some(self.receivers.get_mut(n)?.as_mut()?.control(t))
+    }
+
+    /// Steps on which any CAV's watchdog was braking.
+    pub fn watchdog_steps(&self) -> u64 {
+        self.receivers
+            .iter()
+            .flatten()
+            .map(|r| r.watchdog_steps)
+            .sum()
+    }
+
+    /// Messages lost in both directions.
+    pub fn lost(&self) -> u64 {
+        self.uplink.lost + self.downlink.lost
     }
 }
 

@@ -156,7 +156,7 @@ fn outcomes(rollouts: &[EpisodeRollout]) -> (f64, f64, [usize; 3]) {
 pub struct Selected {
     /// Training episodes done when the selected actors were scored (0: the initial actors).
     pub episodes: usize,
-    /// Their score: the deterministic policy's success rate on the validation episodes.
+    /// Their score: the deployed policy's success rate on the validation episodes.
     pub score: f64,
     /// The initial actors' score.
     pub initial_score: f64,
@@ -167,8 +167,8 @@ pub struct Selected {
 /// The model-selection score of `learner` ([`MappoConfig::select_every`]): the success rate
 /// of its exported policies on the deployed code path — the runtime in-process with its safety
 /// filter, as `rsu-train eval` runs them — over `select_episodes` seeds from
-/// [`crate::mappo::SELECT_SEED0`] per CAV count in `counts`, averaged over the counts, on two
-/// threads (the score does not depend on how the seeds are split).
+/// [`crate::mappo::SELECT_SEED0`] per CAV count in `counts`, averaged over the counts, on the
+/// configured threads (the score does not depend on how the seeds are split).
 fn select_score(learner: &Learner, setup: &Setup, counts: &[usize]) -> anyhow::Result<f64> {
     let files = learner.export();
     let make = || -> anyhow::Result<Box<dyn hil_sim::controllers::Controller + Send>> {
@@ -179,8 +179,15 @@ fn select_score(learner: &Learner, setup: &Setup, counts: &[usize]) -> anyhow::R
     let n = learner.cfg.select_episodes as u64;
     let mut total = 0.0;
     for &cavs in counts {
-        let results =
-            hil_sim::episode::run_many(setup, make, cavs, n, crate::mappo::SELECT_SEED0, 2, false)?;
+        let results = hil_sim::episode::run_many(
+            setup,
+            make,
+            cavs,
+            n,
+            crate::mappo::SELECT_SEED0,
+            learner.cfg.threads,
+            false,
+        )?;
         let ok = results
             .iter()
             .filter(|r| r.outcome == Outcome::Success)
