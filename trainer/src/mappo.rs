@@ -229,6 +229,12 @@ pub struct MappoConfig {
     /// Validation episodes per CAV count of the curriculum in each score; the score is the
     /// success rate on the first map with its full traffic, averaged over those counts.
     pub select_episodes: usize,
+    /// Later actors replace the kept ones only if their score is higher by more than this many
+    /// standard errors of the difference of two success rates over the validation episodes
+    /// (one-sided; 1.645 ≈ 95 %). On 100 seeds per count a score moves by ±10 points by chance
+    /// alone, and with 0 (any higher score wins) a run kept actors scoring 0.62 against the
+    /// start's 0.61 that deployed at 41.3 % failures against 34.9 % (1,000 seeds).
+    pub select_z: f64,
 }
 
 /// First seed of the model-selection episodes ([`MappoConfig::select_every`]).
@@ -284,6 +290,7 @@ impl Default for MappoConfig {
             eval_episodes: 64,
             select_every: 8,
             select_episodes: 100,
+            select_z: 1.645,
         }
     }
 }
@@ -392,6 +399,9 @@ impl MappoConfig {
         }
         if self.eval_every > 0 && !(1..=100_000).contains(&self.eval_episodes) {
             return bad("eval_episodes", "must be 1 to 100000 when eval_every > 0");
+        }
+        if !(self.select_z.is_finite() && self.select_z >= 0.0) {
+            return bad("select_z", "must be finite and ≥ 0");
         }
         if self.select_every > 0 && !(1..=100_000).contains(&self.select_episodes) {
             return bad(

@@ -151,7 +151,8 @@ fn outcomes(rollouts: &[EpisodeRollout]) -> (f64, f64, [usize; 3]) {
     )
 }
 
-/// Which actors a run ended with under model selection ([`MappoConfig::select_every`]).
+/// Which actors a run ended with under model selection ([`MappoConfig::select_every`]): the
+/// first whose score beat the kept ones' ([`beats`]), in turn.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Selected {
     /// Training episodes done when the selected actors were scored (0: the initial actors).
@@ -162,6 +163,15 @@ pub struct Selected {
     pub initial_score: f64,
     /// The last actors' score.
     pub last_score: f64,
+}
+
+/// Whether a success rate `new` beats `best`, both over `episodes` validation episodes, by
+/// more than `z` standard errors of their difference (`√(2 p (1 − p) / episodes)` with `p` their
+/// mean; [`MappoConfig::select_z`]).
+pub fn beats(new: f64, best: f64, episodes: usize, z: f64) -> bool {
+    let p = (new + best) / 2.0;
+    let se = (2.0 * p * (1.0 - p) / episodes.max(1) as f64).sqrt();
+    new - best > z * se
 }
 
 /// The model-selection score of `learner` ([`MappoConfig::select_every`]): the success rate
@@ -290,7 +300,11 @@ pub fn run_on(
         {
             let score = select_score(&learner, &setups[0], &counts)?;
             last_score = score;
-            if best.as_ref().is_some_and(|b| score > b.0) {
+            let episodes = m.select_episodes * counts.len();
+            if best
+                .as_ref()
+                .is_some_and(|b| beats(score, b.0, episodes, m.select_z))
+            {
                 best = Some((score, done, learner.actors.clone()));
             }
             Some(score)

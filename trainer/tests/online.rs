@@ -138,9 +138,22 @@ fn a_scheduled_sigma_follows_its_schedule() {
     assert!(e.to_string().contains("final_log_std"), "{e}");
 }
 
-/// Model selection: the run ends with the actors that scored best on the validation seeds
-/// (the initial ones included), and re-scoring what it returns with `rsu-train eval`'s code
-/// gives that score.
+/// The selection margin against hand-computed values: at 0.30 and 0.40 over 100 episodes the
+/// difference's standard error is √(2 · 0.35 · 0.65 / 100) ≈ 0.0675, so 0.40 beats 0.30 at
+/// z = 1.4 (margin 0.0944) but not at z = 1.645 (0.111); z = 0 is "any higher score".
+#[test]
+fn the_selection_margin_matches_hand_computed_values() {
+    assert!(online::beats(0.40, 0.30, 100, 1.4));
+    assert!(!online::beats(0.40, 0.30, 100, 1.645));
+    assert!(online::beats(0.31, 0.30, 100, 0.0));
+    assert!(!online::beats(0.30, 0.30, 100, 0.0));
+    // 400 episodes halve the standard error: 0.40 over 0.30 now clears 1.645.
+    assert!(online::beats(0.40, 0.30, 400, 1.645));
+}
+
+/// Model selection: the run ends with the actors kept by the selection rule (the initial ones
+/// included; a later score must beat the kept one by the margin), and re-scoring what it
+/// returns with `rsu-train eval`'s code gives that score.
 #[test]
 fn model_selection_returns_the_best_scored_actors() {
     // The learning test's run (below), shorter: the deployed score moves over it.
@@ -168,8 +181,19 @@ fn model_selection_returns_the_best_scored_actors() {
         "the scores differ, so the choice is a real one"
     );
     assert_eq!(sel.last_score, *scores.last().unwrap());
-    let best = scores.iter().copied().fold(sel.initial_score, f64::max);
-    assert_eq!(sel.score, best);
+    // The kept score: each later one replaces it only if it beats it by the margin.
+    let kept = scores.iter().fold(sel.initial_score, |k, &x| {
+        if online::beats(x, k, 32, cfg.mappo.select_z) {
+            x
+        } else {
+            k
+        }
+    });
+    assert_eq!(sel.score, kept);
+    assert!(
+        sel.score > sel.initial_score,
+        "something beat the start here"
+    );
     // Re-scored by `rsu-train eval`'s code (the deployed path, safety filter on).
     let dir = common::scratch("selection");
     runtime::policy::write_dir(&dir.join("w"), &learner.export()).unwrap();
