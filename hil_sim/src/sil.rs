@@ -69,11 +69,7 @@ impl InProcess {
         files: &[weights::WeightFile; 3],
         safety: bool,
     ) -> anyhow::Result<InProcess> {
-        let make = |f: &weights::WeightFile| {
-            runtime::policy::Policy::new(f)
-                .map_err(|e| anyhow::anyhow!("{} policy: {e}", f.header.role.name()))
-        };
-        let policies = [make(&files[0])?, make(&files[1])?, make(&files[2])?];
+        let policies = runtime::policy::from_files(files).map_err(|e| anyhow::anyhow!("{e}"))?;
         InProcess::with_policies(map, policies, safety)
     }
 

@@ -130,9 +130,9 @@ impl Stage {
 /// it is an option, not the default.
 ///
 /// Session 7: σ follows a schedule from 0.2 to 0.03 (`final_log_std` −3.5) instead of being
-/// learned, and model selection (`select_every` 8) ends the run with the best-scoring actors.
-/// From the same offline actors, 960 episodes on cross4 with 1 CAV, deployed with the safety
-/// filter on 1,000 seeds: learned σ (it stayed at 0.20) 49.8 % [46.7, 52.9] failures, 185
+/// learned, and model selection (`select_every` 8) ends the run with the kept actors. From the
+/// same offline actors, 960 episodes on cross4 with 1 CAV (actions not yet over the V2I
+/// channel), deployed with the safety filter on 1,000 seeds: learned σ (it stayed at 0.20) 49.8 % [46.7, 52.9] failures, 185
 /// timeouts; scheduled σ 44.6 % [41.5, 47.7], 48 timeouts; the offline actors themselves
 /// 43.8 % [40.8, 46.9], 39 timeouts. With a learned σ the training episodes never show the
 /// deployed policy's stop (the noise, rectified at 0 m/s, makes a standing car creep off), so
@@ -171,10 +171,8 @@ pub struct MappoConfig {
     /// Lower bound of log σ.
     pub min_log_std: f64,
     /// If set, log σ is not learned but follows a schedule: from `init_log_std` linearly to this
-    /// over the run (set after each update for the next rollouts, [`Learner::schedule_sigma`]). With a learned σ that stays
-    /// near its start, the training episodes never show what the deployed (noise-free) policy
-    /// does: rectified by the speed's floor at 0, the noise makes a standing car creep off, so a
-    /// policy that stops for good when deployed never does so in training.
+    /// over the run, set after each update for the next rollouts ([`Learner::schedule_sigma`];
+    /// why: the struct's docs).
     pub final_log_std: Option<f64>,
     /// Steps each agent's exploration noise is held for (1: fresh every step). Held noise
     /// explores what matters here — seconds of acceleration or steering — instead of 0.1 s
@@ -222,9 +220,10 @@ pub struct MappoConfig {
     /// Model selection: before the first update, every this many updates and after the last,
     /// the exported policies are scored on the deployed code path (the runtime in-process with
     /// its safety filter, as `rsu-train eval`) over validation episodes (seeds from
-    /// [`SELECT_SEED0`], disjoint from evaluation's and training's), and the run ends with the
-    /// best-scoring actors — the initial ones among them, so fine-tuning that does not help
-    /// leaves the pre-trained policy. 0: off, the run ends with the last actors.
+    /// [`SELECT_SEED0`], disjoint from evaluation's and training's). The initial actors are kept
+    /// first; later ones replace the kept ones when their score beats it by the `select_z`
+    /// margin, and the run ends with the kept actors — so fine-tuning that does not help leaves
+    /// the pre-trained policy. 0: off, the run ends with the last actors.
     pub select_every: usize,
     /// Validation episodes per CAV count of the curriculum in each score; the score is the
     /// success rate on the first map with its full traffic, averaged over those counts.
@@ -1686,10 +1685,11 @@ fn actor_step(
         }
     }
     // The entropy bonus: −c_ent · Σ_j (log σ_j + const). A scheduled σ is not learned.
-    for d in &mut d_ls {
-        *d -= cfg.entropy_coef;
-        if cfg.final_log_std.is_some() {
-            *d = 0.0;
+    if cfg.final_log_std.is_some() {
+        d_ls = [0.0; 2];
+    } else {
+        for d in &mut d_ls {
+            *d -= cfg.entropy_coef;
         }
     }
     actor.backward(&b, &pass, d_mean.view(), [d_ls[0] as f32, d_ls[1] as f32]);

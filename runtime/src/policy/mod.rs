@@ -127,14 +127,27 @@ pub fn read_dir(dir: &std::path::Path) -> Result<[WeightFile; 3], LoadError> {
 /// Loads the three role policies of a directory ([`read_dir`], then [`Policy::new`]). Set-up
 /// only: reads files and allocates.
 pub fn load_dir(dir: &std::path::Path) -> Result<[Policy; 3], LoadError> {
-    let [l, s, r] = read_dir(dir)?;
-    let make = |f: &WeightFile| {
-        Policy::new(f).map_err(|error| LoadError::Policy {
-            role: f.header.role,
-            error,
-        })
+    from_files(&read_dir(dir)?)
+}
+
+/// The three role policies from weight files in memory (left, straight, right, as [`read_dir`]
+/// returns them; each checked to be trained for its place). Set-up only: allocates.
+pub fn from_files(files: &[WeightFile; 3]) -> Result<[Policy; 3], LoadError> {
+    let make = |f: &WeightFile, role: Role| {
+        if f.header.role != role {
+            let error = PolicyError::RoleMismatch {
+                expected: role,
+                found: f.header.role,
+            };
+            return Err(LoadError::Policy { role, error });
+        }
+        Policy::new(f).map_err(|error| LoadError::Policy { role, error })
     };
-    Ok([make(&l)?, make(&s)?, make(&r)?])
+    Ok([
+        make(&files[0], Role::Left)?,
+        make(&files[1], Role::Straight)?,
+        make(&files[2], Role::Right)?,
+    ])
 }
 
 /// Writes weight files into `dir` (created if missing) as `ROLE.rsuw`, the layout

@@ -261,3 +261,25 @@ fn constant_weights_give_their_action_whatever_the_input() {
     );
     assert!(constant_weights(Role::Left, &arch, f32::NAN, 0.0).is_none());
 }
+
+#[test]
+fn from_files_loads_three_roles_in_order_and_names_a_misplaced_one() {
+    let arch = Architecture::default();
+    let [l, s, r] = Role::ALL.map(|role| random_weights(role, 2, &arch));
+    let ok = from_files(&[l.clone(), s.clone(), r.clone()]).unwrap();
+    assert_eq!(ok.map(|p| p.role()), Role::ALL);
+    match from_files(&[s, l, r]) {
+        Err(LoadError::Policy {
+            role: Role::Left,
+            error:
+                PolicyError::RoleMismatch {
+                    expected: Role::Left,
+                    found: Role::Straight,
+                },
+        }) => {}
+        other => panic!(
+            "expected a role mismatch for the left slot, got {:?}",
+            other.err()
+        ),
+    }
+}
