@@ -147,6 +147,9 @@ pub const IMPATIENCE_AFTER_S: f64 = 20.0;
 pub const IMPATIENCE_RAMP_S: f64 = 20.0;
 /// Perceived road users slower than this, before a conflict zone, count as waiting, m/s.
 pub const STOPPED_MPS: f64 = 0.5;
+/// A road user that must yield to the CAV but would need to brake harder than this to stop before
+/// the conflict zone is taken not to yield, m/s².
+pub const YIELD_DECEL_MPS2: f64 = 2.0;
 /// Creeping speed, m/s.
 pub const CREEP_SPEED_MPS: f64 = 2.0;
 /// How long the rule waits at the creep limit with the view still blocked, s.
@@ -340,10 +343,12 @@ struct CheckOptions<'a> {
 /// stopped-object threshold, and so is one on a movement that must yield that is braking to a
 /// stop before the zone). Not clear if the other arrives less than `opts.margin_scale ×`
 /// [`MARGIN_AFTER_S`] after the CAV would leave and leaves less than `opts.margin_scale ×`
-/// [`MARGIN_BEFORE_S`] before it would arrive. Also not clear if any road user, whatever its
-/// right of way, is due at a zone ahead within 1.5 s and would need more than 3.5 m/s² to stop
-/// before it (one that is not going to yield). `creep_limit` is the arc length where the first
-/// conflict zone starts (the front bumper stays before it while waiting).
+/// [`MARGIN_BEFORE_S`] before it would arrive. A road user on a movement that must yield to the
+/// CAV is checked the same way once it is in the zone or would need more than
+/// [`YIELD_DECEL_MPS2`] to stop before it (it has taken the gap too). Also not clear if any road
+/// user, whatever its right of way, is due at a zone ahead within 1.5 s and would need more than
+/// 3.5 m/s² to stop before it (one that is not going to yield). `creep_limit` is the arc length
+/// where the first conflict zone starts (the front bumper stays before it while waiting).
 fn junction_check(
     map: &Map,
     info: &[MovementInfo],
@@ -387,7 +392,12 @@ fn junction_check(
                 && !map.movements[om].yields_to.is_empty()
                 && acc < -0.5
                 && fr + v * v / (2.0 * -acc) < span_o[0] - 0.5;
-            if opts.all_conflicts || m.yields_to.contains(&om) {
+            // One that must yield to the CAV but can no longer stop comfortably before the zone
+            // (or is in it) is not going to: check it like one with right of way.
+            let d_o = (span_o[0] - fr).max(0.01);
+            let not_yielding = inside
+                || v >= STOPPED_MPS && !stopping_before && v * v / (2.0 * d_o) > YIELD_DECEL_MPS2;
+            if opts.all_conflicts || m.yields_to.contains(&om) || not_yielding {
                 let f_in = if inside {
                     0.0
                 } else if v < STOPPED_MPS || stopping_before {
@@ -423,8 +433,7 @@ fn junction_check(
             } else {
                 (span_o[0] - fr) / v.max(0.1)
             };
-            let d = (span_o[0] - fr).max(0.01);
-            if eta < 1.5 && (inside || v * v / (2.0 * d) > 3.5) && span_me[0] > front - 1.0 {
+            if eta < 1.5 && (inside || v * v / (2.0 * d_o) > 3.5) && span_me[0] > front - 1.0 {
                 clear = false;
             }
         }
@@ -797,6 +806,84 @@ mod tests {
         assert_eq!(st.margin_scale(1e6), 0.0);
         st.committed = true;
         assert_eq!(st.margin_scale(1e6), 1.0, "a committed CAV no longer waits");
+    }
+
+    #[test]
+    fn a_road_user_that_can_no_longer_yield_blocks_the_cav() {
+        let map = crate::map::load("cross4").unwrap();
+        let info = crate::world::movement_info(&map);
+        // A CAV with right of way, at rest before its first conflict zone, and a driver going
+        // straight on a movement that must yield to it.
+        let (mc, mo, span_c, span_o) = map
+            .conflicts
+            .iter()
+            .flat_map(|z| {
+                [
+                    (z.a, z.b, z.a_span, z.b_span),
+                    (z.b, z.a, z.b_span, z.a_span),
+                ]
+            })
+            .find(|&(a, b, _, _)| {
+                let (ma, mb) = (&map.movements[a], &map.movements[b]);
+                mb.yields_to.contains(&a) && !ma.yields_to.contains(&b) && mb.turn == Turn::Straight
+            })
+            .expect("cross4 has a priority conflict");
+        let m = &map.movements[mc];
+        let first = map
+            .conflicts_of(mc)
+            .map(|z| z.1[0])
+            .fold(span_c[0], f64::min);
+        let s = first - VehicleParams::CAR.length / 2.0 - 1.0;
+        let k = Kinematics {
+            pos: m.path.point_at(s),
+            heading: m.path.heading_at(s),
+            speed: 0.0,
+            steer: 0.0,
+            accel: 0.0,
+            yaw_rate: 0.0,
+        };
+        let check = |before_zone: f64, speed: f64| {
+            let path = &map.movements[mo].path;
+            let so = span_o[0] - before_zone;
+            let h = path.heading_at(so);
+            let other = Perceived {
+                pos: path.point_at(so),
+                heading: h,
+                vel: [speed * h.cos(), speed * h.sin()],
+                ..car(5, 0.0)
+            };
+            let objects = [other];
+            let c = CavInput {
+                index: 0,
+                id: 1,
+                k,
+                params: VehicleParams::CAR,
+                movement: mc,
+                s,
+                objects: &objects,
+                cav_ids: &[],
+                sight_clear: true,
+            };
+            let opts = CheckOptions {
+                all_conflicts: false,
+                skip: &[],
+                margin_scale: 1.0,
+            };
+            junction_check(&map, &info, &c, opts, &Tracks::default(), &mut Vec::new()).0
+        };
+        // 40 m out at 10 m/s it can still stop at 1.25 m/s²: it is expected to yield.
+        assert!(
+            check(40.0, 10.0),
+            "a driver who can still yield does not hold the CAV"
+        );
+        // 18 m out at 10 m/s it would need 2.8 m/s²: it has taken the gap (and is 1.8 s away,
+        // too far for the 1.5 s emergency check).
+        assert!(
+            !check(18.0, 10.0),
+            "a driver who can no longer yield holds the CAV"
+        );
+        // Standing 18 m out it waits.
+        assert!(check(18.0, 0.0));
     }
 
     #[test]
