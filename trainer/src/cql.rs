@@ -84,6 +84,12 @@ pub struct CqlConfig {
     /// critics learn (the original CQL code's `policy_eval_start`): a random critic's gradient
     /// would otherwise steer the actor away from the data before the critic means anything.
     pub bc_warmup: usize,
+    /// Behaviour-cloning steps of the actor alone before the first CQL step (no critic is
+    /// touched; about 12 ms a step with the default sizes, a quarter of a CQL step). Off by
+    /// default: measured in session 8 (README, offline stage), 20,000 of them before the CQL
+    /// steps, or 50,000 alone, fit the data far better (cloning loss 0.04 against 0.14) but
+    /// did not change the deployed failure rate beyond run-to-run noise.
+    pub bc_pretrain: usize,
     /// Global gradient-norm clip for each network.
     pub grad_clip: f64,
     /// Gradient steps per role.
@@ -111,6 +117,7 @@ impl Default for CqlConfig {
             normalize_q: true,
             balance_bc: true,
             bc_warmup: 500,
+            bc_pretrain: 0,
             grad_clip: 10.0,
             steps: 3000,
             log_every: 100,
@@ -616,6 +623,30 @@ impl Cql {
             }
         }
         losses
+    }
+
+    /// One behaviour-cloning step of the actor alone on `b` ([`CqlConfig::bc_pretrain`]);
+    /// returns the cloning loss before the step.
+    pub fn clone_step(&mut self, b: &Batch) -> f64 {
+        flush_denormals();
+        let (_, a, cache) = self.actor.forward(b.obs.clone());
+        let n = a.nrows();
+        let nf = n as f32;
+        let mut bc = 0.0f64;
+        let mut da = Array2::zeros(a.raw_dim());
+        for ((idx, d), (&x, &t)) in da.indexed_iter_mut().zip(a.iter().zip(b.act.iter())) {
+            let w = self.bc_weights[idx.1 % 2];
+            bc += f64::from(w * (x - t) * (x - t));
+            *d = 2.0 * w * (x - t) / nf;
+        }
+        let dy = tanh_backward(&a, da.view());
+        self.actor.params.zero_grad();
+        self.actor
+            .net
+            .backward(&mut self.actor.params, &cache, dy.view());
+        self.actor.params.clip_grad_norm(self.cfg.grad_clip as f32);
+        self.actor_opt.step(&mut self.actor.params);
+        bc / n as f64
     }
 
     fn update_actor(&mut self, b: &Batch, losses: &mut Losses) {

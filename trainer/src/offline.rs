@@ -503,6 +503,13 @@ pub fn train_role(
     learner.balance(action_variance(train));
     let mut log = Vec::new();
     let mut rows = vec![0usize; cfg.batch];
+    for _ in 0..cfg.bc_pretrain {
+        let n = train.len() as u64;
+        for r in rows.iter_mut() {
+            *r = learner.rng().below(n) as usize;
+        }
+        learner.clone_step(&train.batch(&rows));
+    }
     for step in 1..=cfg.steps {
         let n = train.len() as u64;
         for r in rows.iter_mut() {

@@ -48,6 +48,7 @@ fn small(steps: usize, threads: usize) -> CqlConfig {
         steps,
         log_every: 10,
         bc_warmup: steps / 2,
+        bc_pretrain: 5,
         threads,
         ..CqlConfig::default()
     }
@@ -134,4 +135,23 @@ fn a_seed_fixes_the_trained_bytes_and_threads_do_not_change_them() {
     assert_eq!(a, run(9, 1), "same seed, same bytes");
     assert_eq!(a, run(9, 2), "two threads, same bytes");
     assert_ne!(a.0, run(10, 1).0, "another seed, other weights");
+}
+
+#[test]
+fn cloning_before_cql_brings_the_actor_closer_to_the_data() {
+    let (d, _) = data();
+    let val_mse = |bc_pretrain: usize| {
+        let cfg = CqlConfig {
+            steps: 1,
+            bc_pretrain,
+            ..small(1, 1)
+        };
+        let (_, log) = offline::train_role(Role::Straight, d, &cfg, 3, |_, _| {});
+        log.last().unwrap().val_action_mse
+    };
+    let (none, some) = (val_mse(0), val_mse(300));
+    assert!(
+        some < 0.5 * none,
+        "validation action MSE {none} without cloning steps, {some} after 300"
+    );
 }
