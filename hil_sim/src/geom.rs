@@ -29,9 +29,10 @@ pub fn cross(a: P2, b: P2) -> f64 {
     a[0] * b[1] - a[1] * b[0]
 }
 
-/// Euclidean length.
+/// Euclidean length. `sqrt(x² + y²)`, not `f64::hypot`: the plant's coordinates are metres, far
+/// from overflow, and libm's careful `hypot` was 18 % of an evaluation's time (perf, session 8).
 pub fn norm(a: P2) -> f64 {
-    a[0].hypot(a[1])
+    (a[0] * a[0] + a[1] * a[1]).sqrt()
 }
 
 /// Distance between two points.
@@ -320,7 +321,7 @@ impl Obb {
 
     /// Separating-axis overlap test (touching counts as overlap).
     pub fn overlaps(&self, o: &Obb) -> bool {
-        let r = self.hl.hypot(self.hw) + o.hl.hypot(o.hw);
+        let r = norm([self.hl, self.hw]) + norm([o.hl, o.hw]);
         if dist(self.c, o.c) > r {
             return false;
         }

@@ -306,7 +306,7 @@ pub fn sight_blocked(world: &World, a: P2, b: P2, except: [u32; 2]) -> bool {
         if except.contains(&id) {
             continue;
         }
-        if crate::world::point_segment_distance(car.c, a, b) > car.hl.hypot(car.hw) {
+        if crate::world::point_segment_distance(car.c, a, b) > crate::geom::norm([car.hl, car.hw]) {
             continue;
         }
         if car.hits_segment(a, b) {
@@ -317,7 +317,7 @@ pub fn sight_blocked(world: &World, a: P2, b: P2, except: [u32; 2]) -> bool {
         if except.contains(&v.id) {
             continue;
         }
-        let r = v.params.length.hypot(v.params.width) / 2.0;
+        let r = crate::geom::norm([v.params.length, v.params.width]) / 2.0;
         if crate::world::point_segment_distance(v.k.pos, a, b) > r {
             continue;
         }
