@@ -630,15 +630,7 @@ impl Cql {
     pub fn clone_step(&mut self, b: &Batch) -> f64 {
         flush_denormals();
         let (_, a, cache) = self.actor.forward(b.obs.clone());
-        let n = a.nrows();
-        let nf = n as f32;
-        let mut bc = 0.0f64;
-        let mut da = Array2::zeros(a.raw_dim());
-        for ((idx, d), (&x, &t)) in da.indexed_iter_mut().zip(a.iter().zip(b.act.iter())) {
-            let w = self.bc_weights[idx.1 % 2];
-            bc += f64::from(w * (x - t) * (x - t));
-            *d = 2.0 * w * (x - t) / nf;
-        }
+        let (bc, da) = cloning_loss(a.view(), b.act.view(), 1.0, self.bc_weights);
         let dy = tanh_backward(&a, da.view());
         self.actor.params.zero_grad();
         self.actor
@@ -646,7 +638,7 @@ impl Cql {
             .backward(&mut self.actor.params, &cache, dy.view());
         self.actor.params.clip_grad_norm(self.cfg.grad_clip as f32);
         self.actor_opt.step(&mut self.actor.params);
-        bc / n as f64
+        bc
     }
 
     fn update_actor(&mut self, b: &Batch, losses: &mut Losses) {
@@ -782,7 +774,6 @@ pub fn actor_loss<F: Real>(
 ) -> ActorLoss<F> {
     let n = a.nrows();
     let nf = F::from(n).unwrap_or_else(F::one);
-    let two = F::one() + F::one();
     let f = |v: F| v.to_f64().unwrap_or(f64::NAN);
     let q_min: Vec<F> = (0..n).map(|i| q0[[i, 0]].min(q1[[i, 0]])).collect();
     let q_mean = q_min.iter().map(|&q| f(q)).sum::<f64>() / n as f64;
@@ -797,14 +788,7 @@ pub fn actor_loss<F: Real>(
         let j = usize::from(q1[[i, 0]] < q0[[i, 0]]);
         dq[j][[i, 0]] = -lambda_q / nf;
     }
-    let mut bc = 0.0;
-    let mut da = Array2::zeros(a.raw_dim());
-    for ((idx, d), (&x, &t)) in da.indexed_iter_mut().zip(a.iter().zip(data.iter())) {
-        let w = bc_weights[idx.1 % 2];
-        bc += f(w * (x - t) * (x - t));
-        *d = two * lambda_bc * w * (x - t) / nf;
-    }
-    let bc = bc / n as f64;
+    let (bc, da) = cloning_loss(a, data, lambda_bc, bc_weights);
     ActorLoss {
         loss: -f(lambda_q) * q_mean + f(lambda_bc) * bc,
         bc,
@@ -812,6 +796,27 @@ pub fn actor_loss<F: Real>(
         dq,
         da,
     }
+}
+
+/// The weighted cloning term `mean_i Σ_j w_j (a_ij − data_ij)²` and the gradient of
+/// `λ_BC ·` it with respect to `a`.
+fn cloning_loss<F: Real>(
+    a: ArrayView2<'_, F>,
+    data: ArrayView2<'_, F>,
+    lambda_bc: F,
+    bc_weights: [F; 2],
+) -> (f64, Array2<F>) {
+    let n = a.nrows();
+    let nf = F::from(n).unwrap_or_else(F::one);
+    let two = F::one() + F::one();
+    let mut bc = 0.0;
+    let mut da = Array2::zeros(a.raw_dim());
+    for ((idx, d), (&x, &t)) in da.indexed_iter_mut().zip(a.iter().zip(data.iter())) {
+        let w = bc_weights[idx.1 % 2];
+        bc += (w * (x - t) * (x - t)).to_f64().unwrap_or(f64::NAN);
+        *d = two * lambda_bc * w * (x - t) / nf;
+    }
+    (bc / n as f64, da)
 }
 
 #[cfg(test)]
