@@ -625,19 +625,25 @@ impl Cql {
         losses
     }
 
+    /// One optimiser step of the actor from `da`, the loss gradient with respect to its squashed
+    /// actions `a` (forward pass `cache`), clipped.
+    fn step_actor(&mut self, a: &Array2<f32>, cache: &MlpCache<f32>, da: &Array2<f32>) {
+        let dy = tanh_backward(a, da.view());
+        self.actor.params.zero_grad();
+        self.actor
+            .net
+            .backward(&mut self.actor.params, cache, dy.view());
+        self.actor.params.clip_grad_norm(self.cfg.grad_clip as f32);
+        self.actor_opt.step(&mut self.actor.params);
+    }
+
     /// One behaviour-cloning step of the actor alone on `b` ([`CqlConfig::bc_pretrain`]);
     /// returns the cloning loss before the step.
     pub fn clone_step(&mut self, b: &Batch) -> f64 {
         flush_denormals();
         let (_, a, cache) = self.actor.forward(b.obs.clone());
         let (bc, da) = cloning_loss(a.view(), b.act.view(), 1.0, self.bc_weights);
-        let dy = tanh_backward(&a, da.view());
-        self.actor.params.zero_grad();
-        self.actor
-            .net
-            .backward(&mut self.actor.params, &cache, dy.view());
-        self.actor.params.clip_grad_norm(self.cfg.grad_clip as f32);
-        self.actor_opt.step(&mut self.actor.params);
+        self.step_actor(&a, &cache, &da);
         bc
     }
 
@@ -674,13 +680,7 @@ impl Cql {
             || c1.backward(b.obs.view(), &p1, parts.dq[1].view()),
         );
         let da = da0 + da1 + &parts.da;
-        let dy = tanh_backward(&a, da.view());
-        self.actor.params.zero_grad();
-        self.actor
-            .net
-            .backward(&mut self.actor.params, &cache, dy.view());
-        self.actor.params.clip_grad_norm(self.cfg.grad_clip as f32);
-        self.actor_opt.step(&mut self.actor.params);
+        self.step_actor(&a, &cache, &da);
         losses.bc = parts.bc;
         losses.q_mean = parts.q_mean;
         losses.actor_loss = parts.loss;
