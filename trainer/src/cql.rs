@@ -87,8 +87,9 @@ pub struct CqlConfig {
     /// Behaviour-cloning steps of the actor alone before the first CQL step (no critic is
     /// touched; about 12 ms a step with the default sizes, a quarter of a CQL step). Off by
     /// default: measured in session 8 (README, offline stage), 20,000 of them before the CQL
-    /// steps, or 50,000 alone, fit the data far better (cloning loss 0.04 against 0.14) but
-    /// did not change the deployed failure rate beyond run-to-run noise.
+    /// steps, or 50,000 alone, fit the training data far better (cloning loss down to 0.04 from
+    /// 0.14) but not the held-out recordings, and did not change the deployed failure rate
+    /// beyond run-to-run noise.
     pub bc_pretrain: usize,
     /// Global gradient-norm clip for each network.
     pub grad_clip: f64,
