@@ -678,7 +678,11 @@ struct AllArgs {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 struct AllConfig {
-    /// Synthetic recordings to make.
+    /// Synthetic recordings to make. The default, 48 of 10 minutes (8 hours), is what the offline
+    /// actors need to drive: on the same 3,000 gradient steps per role, 0.5 / 2 / 8 hours of
+    /// recordings gave 34.9 / 19.6 / 12.3 % failures at 1 CAV (cross4, 1,000 seeds, safety filter
+    /// on) — the actors generalise from more scenes, not from more steps (README, "The offline
+    /// stage"). The offline stage then takes about 11 minutes instead of 7.
     recordings: u32,
     /// Minutes of traffic in each.
     minutes: f64,
@@ -695,7 +699,7 @@ struct AllConfig {
 impl Default for AllConfig {
     fn default() -> Self {
         AllConfig {
-            recordings: 3,
+            recordings: 48,
             minutes: 10.0,
             map: "cross4".into(),
             offline: OfflineConfig::default(),
