@@ -122,7 +122,17 @@ pub struct DataConfig {
     pub speed_mps: f64,
     /// Time over which the speed offset blends back, s.
     pub speed_blend_s: f64,
+    /// Restart copies of every training scene: each starts standing still at a random step
+    /// where the recorded driver was moving (at least [`RESTART_MIN_SPEED_MPS`]) and catches up
+    /// with the recording over `speed_blend_s` ([`scenes::perturbed`] with the speed offset
+    /// minus the driver's speed). Recordings show drivers standing only where something holds
+    /// them (a queue, a gap); a clone that has braked to a stop elsewhere has never seen anyone
+    /// set off from there, and stays. 0 turns them off.
+    pub restarts: usize,
 }
+
+/// Least recorded speed at the step a restart copy starts from, m/s.
+pub const RESTART_MIN_SPEED_MPS: f64 = 3.0;
 
 impl Default for DataConfig {
     fn default() -> Self {
@@ -136,6 +146,7 @@ impl Default for DataConfig {
             blend_s: 3.0,
             speed_mps: 0.0,
             speed_blend_s: 6.0,
+            restarts: 2,
         }
     }
 }
@@ -149,6 +160,9 @@ impl DataConfig {
         }
         if self.perturbations > 16 {
             return bad("data.perturbations", "must be 0 to 16");
+        }
+        if self.restarts > 16 {
+            return bad("data.restarts", "must be 0 to 16");
         }
         if !(self.lateral_m.is_finite() && (0.0..=3.0).contains(&self.lateral_m)) {
             return bad(
@@ -262,6 +276,8 @@ pub struct OfflineData {
     pub train_scenes: usize,
     /// Perturbed copies of them added to the training data.
     pub perturbed_scenes: usize,
+    /// Restart copies of them (`DataConfig::restarts`) added to the training data.
+    pub restart_scenes: usize,
     /// Tracks that gave no scene, and why.
     pub skipped: Skipped,
     /// How the split was made: `"recordings"` or `"scenes"`.
@@ -335,6 +351,7 @@ pub fn load(
         val_scenes: Vec::new(),
         train_scenes: 0,
         perturbed_scenes: 0,
+        restart_scenes: 0,
         skipped: Skipped::default(),
         split: if n_val_recs > 0 {
             "recordings"
@@ -391,6 +408,33 @@ pub fn load(
                     if drive.outcome == ReplayOutcome::Through {
                         push_scene(&mut data.train[role], &p, &frames, map, &r);
                         data.perturbed_scenes += 1;
+                    }
+                }
+                let moving: Vec<usize> = (0..scene.states.len())
+                    .filter(|&k| scene.states[k].speed >= RESTART_MIN_SPEED_MPS)
+                    .collect();
+                for _ in 0..cfg.restarts {
+                    if moving.is_empty() {
+                        break;
+                    }
+                    let k0 = moving[rng.below(moving.len() as u64) as usize];
+                    let how = scenes::Perturbation {
+                        lateral_m: 0.0,
+                        heading_rad: 0.0,
+                        along_m: 0.0,
+                        blend_m: cfg.blend_m,
+                        blend_s: cfg.blend_s,
+                        speed_mps: -scene.states[k0].speed,
+                        speed_blend_s: cfg.speed_blend_s,
+                    };
+                    let Some(p) = scenes::perturbed(&scene, k0, &how, DT) else {
+                        continue;
+                    };
+                    let (drive, r) =
+                        scenes::human_drive(&p, &frames, map, weights, rec.meta.speed_limit, DT);
+                    if drive.outcome == ReplayOutcome::Through {
+                        push_scene(&mut data.train[role], &p, &frames, map, &r);
+                        data.restart_scenes += 1;
                     }
                 }
             }

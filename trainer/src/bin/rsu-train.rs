@@ -114,6 +114,7 @@ struct Summary {
     split: &'static str,
     train_scenes: usize,
     perturbed_scenes: usize,
+    restart_scenes: usize,
     val_scenes: usize,
     skipped: trainer::scenes::Skipped,
     threads: usize,
@@ -271,12 +272,14 @@ fn run_offline(a: &OfflineArgs) -> anyhow::Result<serde_json::Value> {
         a.seed,
     )?;
     eprintln!(
-        "{} recording(s), {:.1} min; {} training scenes (+{} perturbed copies), {} held out ({}); \
+        "{} recording(s), {:.1} min; {} training scenes (+{} perturbed, +{} restart copies), {} held \
+         out ({}); \
          transitions left/straight/right: {}/{}/{} train, {}/{}/{} validation",
         data.recordings.len(),
         data.recorded_s / 60.0,
         data.train_scenes,
         data.perturbed_scenes,
+        data.restart_scenes,
         data.val_scenes.len(),
         data.split,
         data.train[0].len(),
@@ -367,6 +370,7 @@ fn run_offline(a: &OfflineArgs) -> anyhow::Result<serde_json::Value> {
         split: data.split,
         train_scenes: data.train_scenes,
         perturbed_scenes: data.perturbed_scenes,
+        restart_scenes: data.restart_scenes,
         val_scenes: data.val_scenes.len(),
         skipped: data.skipped,
         threads: cfg.cql.threads,
