@@ -123,16 +123,19 @@ pub struct DataConfig {
     /// Time over which the speed offset blends back, s.
     pub speed_blend_s: f64,
     /// Restart copies of every training scene: each starts standing still at a random step
-    /// where the recorded driver was moving (at least [`RESTART_MIN_SPEED_MPS`]) and catches up
-    /// with the recording over `speed_blend_s` ([`scenes::perturbed`] with the speed offset
-    /// minus the driver's speed). Recordings show drivers standing only where something holds
-    /// them (a queue, a gap); a clone that has braked to a stop elsewhere has never seen anyone
-    /// set off from there, and stays. 0 turns them off.
+    /// where the recorded driver was moving (at least [`RESTART_MIN_SPEED_MPS`]) with its wheels
+    /// nearly straight (below [`RESTART_MAX_STEER_RAD`]: at a standstill the wheels' angle is
+    /// not estimable, and is taken as 0) and sets off, following the recording a little later
+    /// ([`scenes::restart`]). Recordings show drivers
+    /// standing only where something holds them (a queue, a gap); a clone that has braked to a
+    /// stop elsewhere has never seen anyone set off from there, and stays. 0 turns them off.
     pub restarts: usize,
 }
 
 /// Least recorded speed at the step a restart copy starts from, m/s.
 pub const RESTART_MIN_SPEED_MPS: f64 = 3.0;
+/// Largest estimated steering angle at the step a restart copy starts from, rad.
+pub const RESTART_MAX_STEER_RAD: f64 = 0.05;
 
 impl Default for DataConfig {
     fn default() -> Self {
@@ -411,23 +414,17 @@ pub fn load(
                     }
                 }
                 let moving: Vec<usize> = (0..scene.states.len())
-                    .filter(|&k| scene.states[k].speed >= RESTART_MIN_SPEED_MPS)
+                    .filter(|&k| {
+                        let st = &scene.states[k];
+                        st.speed >= RESTART_MIN_SPEED_MPS && st.steer.abs() < RESTART_MAX_STEER_RAD
+                    })
                     .collect();
                 for _ in 0..cfg.restarts {
                     if moving.is_empty() {
                         break;
                     }
                     let k0 = moving[rng.below(moving.len() as u64) as usize];
-                    let how = scenes::Perturbation {
-                        lateral_m: 0.0,
-                        heading_rad: 0.0,
-                        along_m: 0.0,
-                        blend_m: cfg.blend_m,
-                        blend_s: cfg.blend_s,
-                        speed_mps: -scene.states[k0].speed,
-                        speed_blend_s: cfg.speed_blend_s,
-                    };
-                    let Some(p) = scenes::perturbed(&scene, k0, &how, DT) else {
+                    let Some(p) = scenes::restart(&scene, k0, DT) else {
                         continue;
                     };
                     let (drive, r) =

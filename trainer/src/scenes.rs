@@ -620,6 +620,82 @@ fn hermite_slope(u: f64) -> (f64, f64) {
     )
 }
 
+/// A copy of `scene` from step `k0` on that starts standing still where the recorded driver
+/// was moving and sets off: the recorded drive from `k0` on, played back at a rate that rises
+/// linearly from 0 to 1 over `ramp = max(2 s, v / RESTART_ACCEL_MPS2)` for the recorded speed
+/// `v` at `k0`. So the copy sets off at once, accelerating by [`RESTART_ACCEL_MPS2`] on top of
+/// the driver's own acceleration (scaled by the rate) until it has the recorded speed, and then
+/// drives the recorded path with the recorded speed profile `ramp / 2` s later than the driver,
+/// never faster than the driver there, to where the driver's scene ends (so the copy has
+/// `ramp / 2` s more steps). Drivers in recordings stand only where something holds
+/// them (a queue, a gap in the traffic), so these copies are the only place a cloned policy
+/// sees a car set off from a stop with nothing in its way. `None` if fewer than `ramp` s of the
+/// scene are left after `k0`, or the driver is (nearly) standing at `k0`.
+pub fn restart(scene: &Scene, k0: usize, dt: f64) -> Option<Scene> {
+    let all = &scene.states;
+    let v = all.get(k0)?.speed;
+    if v < 0.5 {
+        return None;
+    }
+    let ramp = (v / RESTART_ACCEL_MPS2).max(2.0);
+    let n = all.len() - k0;
+    if ((n - 1) as f64) * dt < ramp {
+        return None;
+    }
+    let (dist, total) = arc_lengths(all);
+    // Recording time, in steps after k0, reached by the copy at its step k: the integral of the
+    // rate min(1, k / ramp_steps).
+    let ramp_steps = ramp / dt;
+    let recording_time = |k: f64| {
+        if k >= ramp_steps {
+            k - ramp_steps / 2.0
+        } else {
+            k * k / (2.0 * ramp_steps)
+        }
+    };
+    // Longer than the rest of the recorded drive by the lag, so that it ends where the driver
+    // did.
+    let steps = n + (ramp_steps / 2.0).ceil() as usize;
+    let arc: Vec<f64> = (0..steps)
+        .map(|k| {
+            let t = recording_time(k as f64).min((n - 1) as f64);
+            let i = t.floor() as usize;
+            let j = (i + 1).min(n - 1);
+            let u = t - i as f64;
+            (dist[k0 + i] + (dist[k0 + j] - dist[k0 + i]) * u).min(total)
+        })
+        .collect();
+    // The last step's speed: the recording's at the time the copy has reached.
+    let t = recording_time((steps - 1) as f64).min((n - 1) as f64);
+    let (i, u) = (t.floor() as usize, t.fract());
+    let j = (i + 1).min(n - 1);
+    let last_speed = all[k0 + i].speed + (all[k0 + j].speed - all[k0 + i].speed) * u;
+    Some(copy_along(
+        scene,
+        k0,
+        &dist,
+        &arc,
+        |_| (0.0, 0.0),
+        last_speed,
+        dt,
+    ))
+}
+
+/// Acceleration a restart copy adds to the driver's while it sets off ([`restart`]), m/s².
+pub const RESTART_ACCEL_MPS2: f64 = 1.5;
+
+fn arc_lengths(all: &[EgoState]) -> (Vec<f64>, f64) {
+    let mut dist = Vec::with_capacity(all.len());
+    let mut s = 0.0;
+    for (i, st) in all.iter().enumerate() {
+        if i > 0 {
+            s += (st.pos[0] - all[i - 1].pos[0]).hypot(st.pos[1] - all[i - 1].pos[1]);
+        }
+        dist.push(s);
+    }
+    (dist, s)
+}
+
 /// A copy of `scene` from step `k0` on that starts off the recording — displaced sideways,
 /// turned, and ahead of or behind the recorded position along the path — and blends back onto
 /// it: the "synthesized perturbations" of ChauffeurNet (Bansal et al. 2018), which show a
@@ -650,41 +726,10 @@ pub fn perturbed(scene: &Scene, k0: usize, p: &Perturbation, dt: f64) -> Option<
     if k0 + 3 > all.len() {
         return None;
     }
-    let mut dist = Vec::with_capacity(all.len());
-    let mut s = 0.0;
-    for (i, st) in all.iter().enumerate() {
-        if i > 0 {
-            s += (st.pos[0] - all[i - 1].pos[0]).hypot(st.pos[1] - all[i - 1].pos[1]);
-        }
-        dist.push(s);
-    }
-    let total = s;
+    let (dist, total) = arc_lengths(all);
     if total - dist[k0] < p.blend_m {
         return None;
     }
-    // The recording at arc length `s`: position and heading.
-    let at = |s: f64, hint: &mut usize| {
-        while *hint + 1 < dist.len() && dist[*hint + 1] < s {
-            *hint += 1;
-        }
-        let i = *hint;
-        let j = (i + 1).min(dist.len() - 1);
-        let span = dist[j] - dist[i];
-        let u = if span > 1e-9 {
-            ((s - dist[i]) / span).clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
-        let (a, b) = (&all[i], &all[j]);
-        let pos = [
-            a.pos[0] + (b.pos[0] - a.pos[0]) * u,
-            a.pos[1] + (b.pos[1] - a.pos[1]) * u,
-        ];
-        (
-            pos,
-            a.heading + hil_sim::geom::wrap(b.heading - a.heading) * u,
-        )
-    };
     let n = all.len() - k0;
     let h_steps = (p.blend_s / dt).max(1.0);
     let v_steps = (p.speed_blend_s / dt).max(1.0);
@@ -716,6 +761,49 @@ pub fn perturbed(scene: &Scene, k0: usize, p: &Perturbation, dt: f64) -> Option<
         let slope = (p.lateral_m * dh0 + m0 * dg) / p.blend_m;
         (d, slope)
     };
+    let last_speed = all[all.len() - 1].speed;
+    Some(copy_along(scene, k0, &dist, &arc, offset, last_speed, dt))
+}
+
+/// The copy of `scene` from step `k0` on whose step `k` is at arc length `arc[k]` of the
+/// recorded path (`dist`: the recording's arc length at each step), displaced by `offset(s)` =
+/// (sideways offset, its slope) at the distance `s` it has driven, with `last_speed` at its last
+/// step (the others' speeds come from the arc lengths); its steering angles and actions
+/// estimated from its states as for a recorded track.
+fn copy_along(
+    scene: &Scene,
+    k0: usize,
+    dist: &[f64],
+    arc: &[f64],
+    offset: impl Fn(f64) -> (f64, f64),
+    last_speed: f64,
+    dt: f64,
+) -> Scene {
+    let all = &scene.states;
+    let n = arc.len();
+    // The recording at arc length `s`: position and heading.
+    let at = |s: f64, hint: &mut usize| {
+        while *hint + 1 < dist.len() && dist[*hint + 1] < s {
+            *hint += 1;
+        }
+        let i = *hint;
+        let j = (i + 1).min(dist.len() - 1);
+        let span = dist[j] - dist[i];
+        let u = if span > 1e-9 {
+            ((s - dist[i]) / span).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let (a, b) = (&all[i], &all[j]);
+        let pos = [
+            a.pos[0] + (b.pos[0] - a.pos[0]) * u,
+            a.pos[1] + (b.pos[1] - a.pos[1]) * u,
+        ];
+        (
+            pos,
+            a.heading + hil_sim::geom::wrap(b.heading - a.heading) * u,
+        )
+    };
     let mut hint = 0;
     let track: Vec<TrackState> = (0..n)
         .map(|k| {
@@ -726,7 +814,7 @@ pub fn perturbed(scene: &Scene, k0: usize, p: &Perturbation, dt: f64) -> Option<
             let speed = if k + 1 < n {
                 (arc[k + 1] - arc[k]) / dt
             } else {
-                all[all.len() - 1].speed
+                last_speed
             };
             TrackState {
                 frame: 0,
@@ -757,10 +845,10 @@ pub fn perturbed(scene: &Scene, k0: usize, p: &Perturbation, dt: f64) -> Option<
             steer: steer[i],
         })
         .collect();
-    Some(Scene {
+    Scene {
         first: scene.first + k0,
         states,
         actions,
         ..scene.clone()
-    })
+    }
 }

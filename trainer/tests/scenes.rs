@@ -157,3 +157,90 @@ fn perturbed_copies_start_off_the_path_and_rejoin_it() {
     assert!(checked >= 15, "{checked} copies checked");
     assert!(slowed >= 10, "{slowed} slowed copies checked");
 }
+
+/// A restart copy stands still at its first step where the recorded driver was moving, sets off
+/// at once without exceeding the action limits (so its estimated accelerations are what it
+/// does), follows the recorded drive `ramp / 2` s late and never faster than the driver there,
+/// and its own actions, replayed open loop, keep it on the road.
+#[test]
+fn restart_copies_set_off_from_a_stop_and_follow_the_recording() {
+    let (rec, _) = common::simulate(240.0, 12);
+    let map = hil_sim::map::load("cross4").unwrap();
+    let routes = map.route_map().unwrap();
+    let dir = common::scratch("restart");
+    write_recording(&dir, 6, &rec, &DatasetMeta::default()).unwrap();
+    let r = ind::read_recording(&dir, 6).unwrap();
+    let fs = frames::bev_frames(&r, 0.1, map.id, [0.0, 0.0]);
+    let (list, _) = scenes::scenes_of(&r, &fs, &routes, 0.1);
+    let w = RewardWeights::default();
+    let mut checked = 0;
+    for s in list.iter().filter(|s| s.states.len() > 150) {
+        let Some(k0) = (0..s.states.len() - 120)
+            .find(|&k| s.states[k].speed >= 5.0 && s.states[k].steer.abs() < 0.05)
+        else {
+            continue;
+        };
+        let v = s.states[k0].speed;
+        let q = scenes::restart(s, k0, 0.1).unwrap();
+        assert_eq!(q.first, s.first + k0);
+        let lag_steps = ((v / scenes::RESTART_ACCEL_MPS2).max(2.0) / 0.2).ceil() as usize;
+        assert_eq!(q.states.len(), s.states.len() - k0 + lag_steps);
+        let (end, rec_end) = (q.states.last().unwrap(), s.states.last().unwrap());
+        assert!((end.pos[0] - rec_end.pos[0]).hypot(end.pos[1] - rec_end.pos[1]) < 1e-9);
+        assert!(
+            // The speed of a step is its mean over the step: half of one step's acceleration.
+            q.states[0].speed < scenes::RESTART_ACCEL_MPS2 * 0.1,
+            "starts standing: {}",
+            q.states[0].speed
+        );
+        assert!(
+            q.states[10].speed > 1.0,
+            "sets off within 1 s: {}",
+            q.states[10].speed
+        );
+        // While it sets off, the estimated accelerations reproduce its speeds: none was clipped.
+        let ramp = (v / scenes::RESTART_ACCEL_MPS2).max(2.0);
+        let after = (ramp / 0.1).ceil() as usize + 1;
+        for k in 0..after {
+            let dv = q.states[k + 1].speed - q.states[k].speed;
+            assert!(
+                (q.actions[k][0] * 0.1 - dv).abs() < 1e-9,
+                "step {k}: {dv} in 0.1 s, estimated {}",
+                q.actions[k][0]
+            );
+        }
+        // After the ramp, the recorded drive ramp / 2 s later, at the same place and speed.
+        let lag = ramp / 2.0 / 0.1;
+        for k in after..after + 20 {
+            let t = k as f64 - lag;
+            let (i, u) = (t.floor() as usize, t.fract());
+            let (a, b) = (&s.states[k0 + i], &s.states[k0 + i + 1]);
+            let want = [
+                a.pos[0] + (b.pos[0] - a.pos[0]) * u,
+                a.pos[1] + (b.pos[1] - a.pos[1]) * u,
+            ];
+            let got = q.states[k].pos;
+            assert!(
+                (got[0] - want[0]).hypot(got[1] - want[1]) < 0.05,
+                "step {k}"
+            );
+        }
+        let mut k = 0;
+        let replayed = scenes::replay(&q, &fs, &routes, &w, r.meta.speed_limit, 0.1, |_| {
+            let a = q.actions.get(k).copied().unwrap_or([0.0, 0.0]);
+            k += 1;
+            a
+        });
+        assert_ne!(
+            replayed.outcome,
+            scenes::ReplayOutcome::OffRoad,
+            "track {}",
+            s.track_id
+        );
+        checked += 1;
+    }
+    assert!(checked >= 10, "{checked} restart copies checked");
+    // Too little of the scene left, or a driver standing there: no copy.
+    let s = &list[0];
+    assert!(scenes::restart(s, s.states.len() - 5, 0.1).is_none());
+}
