@@ -10,6 +10,12 @@
 //! runtime's builder, the estimated action normalised to `[−1, 1]²`, the reward of the step
 //! ([`scenes::human_drive`], hil_sim's reward function), and `d = 1` on the last one.
 //!
+//! Training scenes also give copies that are not in the recordings, each scored among the
+//! recorded traffic ([`scenes::human_drive`]) and kept only if it gets through:
+//! `data.perturbations` perturbed copies ([`scenes::perturbed`]: displaced sideways, turned,
+//! ahead or behind, and blended back) and `data.restarts` restart copies ([`scenes::restart`]:
+//! standing still where the driver was moving, then setting off).
+//!
 //! **Validation split.** With two or more recordings, the last `⌈val_fraction · n⌉` of them (by
 //! id) are held out whole; with one recording, the scenes that start last (the final
 //! `val_fraction` of them) are. Validation transitions give the logged validation metrics;
@@ -322,7 +328,7 @@ fn push_scene(
 
 /// Reads every recording in `dir` and builds the per-role transitions and the held-out scenes
 /// (module docs), on junction `map` (id `map_id`, centre `centre`); `seed` draws the
-/// perturbed copies.
+/// perturbed and the restart copies.
 pub fn load(
     dir: &Path,
     map: &RouteMap,
