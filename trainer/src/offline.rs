@@ -132,9 +132,9 @@ pub struct DataConfig {
     /// where the recorded driver was moving (at least [`RESTART_MIN_SPEED_MPS`]) with its wheels
     /// nearly straight (below [`RESTART_MAX_STEER_RAD`]: at a standstill the wheels' angle is
     /// not estimable, and is taken as 0) and sets off, following the recording a little later
-    /// ([`scenes::restart`]). Recordings show drivers
-    /// standing only where something holds them (a queue, a gap); a clone that has braked to a
-    /// stop elsewhere has never seen anyone set off from there, and stays. 0 turns them off.
+    /// ([`scenes::restart`]). Recordings show drivers standing only where something holds them
+    /// (a queue, a gap); a clone that has braked to a stop elsewhere has never seen anyone set
+    /// off from there, and stays. 0 turns them off.
     pub restarts: usize,
 }
 

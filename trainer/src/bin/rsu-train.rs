@@ -683,10 +683,11 @@ struct AllArgs {
 #[serde(deny_unknown_fields, default)]
 struct AllConfig {
     /// Synthetic recordings to make. The default, 48 of 10 minutes (8 hours), is what the offline
-    /// actors need to drive: on the same 3,000 gradient steps per role, 0.5 / 2 / 8 hours of
-    /// recordings gave 34.9 / 19.6 / 12.3 % failures at 1 CAV (cross4, 1,000 seeds, safety filter
-    /// on) — the actors generalise from more scenes, not from more steps (README, "The offline
-    /// stage"). The offline stage then takes about 11 minutes instead of 7.
+    /// actors need: on the same 3,000 gradient steps per role, 0.5 / 2 / 8 hours of recordings
+    /// gave 34.9 / 19.6 / 12.3 % failures at 1 CAV (cross4, 1,000 seeds, safety filter on; a
+    /// second 8-hour run on other recordings 27.2 %) — the actors generalise from more scenes,
+    /// not from more steps (README, "The offline stage"). The offline stage then takes about
+    /// 11 minutes instead of 7.
     recordings: u32,
     /// Minutes of traffic in each.
     minutes: f64,
