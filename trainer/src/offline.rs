@@ -397,6 +397,18 @@ pub fn load(
             } else {
                 push_scene(&mut data.train[role], &scene, &frames, map, &rewards);
                 data.train_scenes += 1;
+                // A copy goes into the training data if it gets through: one pushed into
+                // another road user, or off the road, is no lesson.
+                let train = &mut data.train[role];
+                let mut keep = |p: &Scene| {
+                    let (drive, r) =
+                        scenes::human_drive(p, &frames, map, weights, rec.meta.speed_limit, DT);
+                    let through = drive.outcome == ReplayOutcome::Through;
+                    if through {
+                        push_scene(train, p, &frames, map, &r);
+                    }
+                    through
+                };
                 for _ in 0..cfg.perturbations {
                     let k0 = rng.below(scene.states.len() as u64) as usize;
                     let how = scenes::Perturbation {
@@ -408,15 +420,8 @@ pub fn load(
                         speed_mps: rng.range(-cfg.speed_mps, cfg.speed_mps),
                         speed_blend_s: cfg.speed_blend_s,
                     };
-                    let Some(p) = scenes::perturbed(&scene, k0, &how, DT) else {
-                        continue;
-                    };
-                    let (drive, r) =
-                        scenes::human_drive(&p, &frames, map, weights, rec.meta.speed_limit, DT);
-                    // A copy pushed into another road user, or off the road, is no lesson.
-                    if drive.outcome == ReplayOutcome::Through {
-                        push_scene(&mut data.train[role], &p, &frames, map, &r);
-                        data.perturbed_scenes += 1;
+                    if let Some(p) = scenes::perturbed(&scene, k0, &how, DT) {
+                        data.perturbed_scenes += usize::from(keep(&p));
                     }
                 }
                 let moving: Vec<usize> = (0..scene.states.len())
@@ -430,14 +435,8 @@ pub fn load(
                         break;
                     }
                     let k0 = moving[rng.below(moving.len() as u64) as usize];
-                    let Some(p) = scenes::restart(&scene, k0, DT) else {
-                        continue;
-                    };
-                    let (drive, r) =
-                        scenes::human_drive(&p, &frames, map, weights, rec.meta.speed_limit, DT);
-                    if drive.outcome == ReplayOutcome::Through {
-                        push_scene(&mut data.train[role], &p, &frames, map, &r);
-                        data.restart_scenes += 1;
+                    if let Some(p) = scenes::restart(&scene, k0, DT) {
+                        data.restart_scenes += usize::from(keep(&p));
                     }
                 }
             }

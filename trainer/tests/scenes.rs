@@ -9,16 +9,47 @@ use trainer::{frames, ind};
 
 mod common;
 
-#[test]
-fn recorded_drives_are_scenes_and_replaying_their_actions_reproduces_them() {
-    let (rec, truth) = common::simulate(240.0, 12);
+/// A simulated recording of `secs` s (seed `seed`) written and read back as inD recording `id`
+/// in scratch directory `name`, and its scenes.
+struct Recorded {
+    /// Role and route of every simulated vehicle, by track id.
+    truth: std::collections::HashMap<u32, (weights::Role, u8, u8)>,
+    routes: runtime::geometry::RouteMap,
+    frames: Vec<runtime::wire::BevFrame>,
+    speed_limit: f64,
+    scenes: Vec<scenes::Scene>,
+    skipped: scenes::Skipped,
+}
+
+fn recorded(secs: f64, seed: u64, name: &str, id: u32) -> Recorded {
+    let (rec, truth) = common::simulate(secs, seed);
     let map = hil_sim::map::load("cross4").unwrap();
     let routes = map.route_map().unwrap();
-    let dir = common::scratch("scenes");
-    write_recording(&dir, 3, &rec, &DatasetMeta::default()).unwrap();
-    let r = ind::read_recording(&dir, 3).unwrap();
-    let fs = frames::bev_frames(&r, 0.1, map.id, [0.0, 0.0]);
-    let (list, skipped) = scenes::scenes_of(&r, &fs, &routes, 0.1);
+    let dir = common::scratch(name);
+    write_recording(&dir, id, &rec, &DatasetMeta::default()).unwrap();
+    let r = ind::read_recording(&dir, id).unwrap();
+    let frames = frames::bev_frames(&r, 0.1, map.id, [0.0, 0.0]);
+    let (scenes, skipped) = scenes::scenes_of(&r, &frames, &routes, 0.1);
+    Recorded {
+        truth,
+        routes,
+        frames,
+        speed_limit: r.meta.speed_limit,
+        scenes,
+        skipped,
+    }
+}
+
+#[test]
+fn recorded_drives_are_scenes_and_replaying_their_actions_reproduces_them() {
+    let Recorded {
+        truth,
+        routes,
+        frames: fs,
+        speed_limit,
+        scenes: list,
+        skipped,
+    } = recorded(240.0, 12, "scenes", 3);
     eprintln!("{} scenes, skipped {skipped:?}", list.len());
     assert!(list.len() >= 25, "{} scenes", list.len());
     assert!(
@@ -36,13 +67,13 @@ fn recorded_drives_are_scenes_and_replaying_their_actions_reproduces_them() {
             s.track_id
         );
         assert_eq!(s.states.len(), s.actions.len() + 1);
-        let (human, rewards) = scenes::human_drive(s, &fs, &routes, &w, r.meta.speed_limit, 0.1);
+        let (human, rewards) = scenes::human_drive(s, &fs, &routes, &w, speed_limit, 0.1);
         assert_eq!(rewards.len(), human.steps);
         assert!((rewards.iter().sum::<f64>() - human.ret).abs() < 1e-9);
         through += usize::from(human.outcome == ReplayOutcome::Through);
         // Open loop: the estimated actions, in order, through the bicycle model.
         let mut k = 0;
-        let replayed = scenes::replay(s, &fs, &routes, &w, r.meta.speed_limit, 0.1, |_| {
+        let replayed = scenes::replay(s, &fs, &routes, &w, speed_limit, 0.1, |_| {
             let a = s.actions.get(k).copied().unwrap_or([0.0, 0.0]);
             k += 1;
             a
@@ -72,14 +103,13 @@ fn recorded_drives_are_scenes_and_replaying_their_actions_reproduces_them() {
 /// open loop, drive it back too.
 #[test]
 fn perturbed_copies_start_off_the_path_and_rejoin_it() {
-    let (rec, _) = common::simulate(180.0, 13);
-    let map = hil_sim::map::load("cross4").unwrap();
-    let routes = map.route_map().unwrap();
-    let dir = common::scratch("perturbed");
-    write_recording(&dir, 5, &rec, &DatasetMeta::default()).unwrap();
-    let r = ind::read_recording(&dir, 5).unwrap();
-    let fs = frames::bev_frames(&r, 0.1, map.id, [0.0, 0.0]);
-    let (list, _) = scenes::scenes_of(&r, &fs, &routes, 0.1);
+    let Recorded {
+        routes,
+        frames: fs,
+        speed_limit,
+        scenes: list,
+        ..
+    } = recorded(180.0, 13, "perturbed", 5);
     let w = RewardWeights::default();
     let mut checked = 0;
     let mut slowed = 0;
@@ -142,7 +172,7 @@ fn perturbed_copies_start_off_the_path_and_rejoin_it() {
             slowed += 1;
         }
         let mut k = 0;
-        let replayed = scenes::replay(&p, &fs, &routes, &w, r.meta.speed_limit, 0.1, |_| {
+        let replayed = scenes::replay(&p, &fs, &routes, &w, speed_limit, 0.1, |_| {
             let a = p.actions.get(k).copied().unwrap_or([0.0, 0.0]);
             k += 1;
             a
@@ -164,14 +194,13 @@ fn perturbed_copies_start_off_the_path_and_rejoin_it() {
 /// and its own actions, replayed open loop, keep it on the road.
 #[test]
 fn restart_copies_set_off_from_a_stop_and_follow_the_recording() {
-    let (rec, _) = common::simulate(240.0, 12);
-    let map = hil_sim::map::load("cross4").unwrap();
-    let routes = map.route_map().unwrap();
-    let dir = common::scratch("restart");
-    write_recording(&dir, 6, &rec, &DatasetMeta::default()).unwrap();
-    let r = ind::read_recording(&dir, 6).unwrap();
-    let fs = frames::bev_frames(&r, 0.1, map.id, [0.0, 0.0]);
-    let (list, _) = scenes::scenes_of(&r, &fs, &routes, 0.1);
+    let Recorded {
+        routes,
+        frames: fs,
+        speed_limit,
+        scenes: list,
+        ..
+    } = recorded(240.0, 12, "restart", 6);
     let w = RewardWeights::default();
     let mut checked = 0;
     for s in list.iter().filter(|s| s.states.len() > 150) {
@@ -226,7 +255,7 @@ fn restart_copies_set_off_from_a_stop_and_follow_the_recording() {
             );
         }
         let mut k = 0;
-        let replayed = scenes::replay(&q, &fs, &routes, &w, r.meta.speed_limit, 0.1, |_| {
+        let replayed = scenes::replay(&q, &fs, &routes, &w, speed_limit, 0.1, |_| {
             let a = q.actions.get(k).copied().unwrap_or([0.0, 0.0]);
             k += 1;
             a
