@@ -134,7 +134,10 @@ pub struct DataConfig {
     /// not estimable, and is taken as 0) and sets off, following the recording a little later
     /// ([`scenes::restart`]). Recordings show drivers standing only where something holds them
     /// (a queue, a gap); a clone that has braked to a stop elsewhere has never seen anyone set
-    /// off from there, and stays. 0 turns them off.
+    /// off from there, and stays. 0 turns them off, the default: with 2, on the same 8 hours of
+    /// recordings and seeds 1 and 2, the turning actors left the road far more (1 CAV, cross4,
+    /// 1,000 seeds: 27.6 and 33.5 % failures with 109 and 185 off the road, against 27.2 and
+    /// 16.7 % with 74 and 28 without them; README, "The offline stage").
     pub restarts: usize,
 }
 
@@ -155,7 +158,7 @@ impl Default for DataConfig {
             blend_s: 3.0,
             speed_mps: 0.0,
             speed_blend_s: 6.0,
-            restarts: 2,
+            restarts: 0,
         }
     }
 }
