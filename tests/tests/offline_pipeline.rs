@@ -39,7 +39,8 @@ fn recordings_to_weight_files_the_runtime_accepts() {
     let cfg = dir.join("config.json");
     std::fs::write(
         &cfg,
-        r#"{"cql": {"batch": 64, "hidden": [64, 64], "log_every": 5, "bc_warmup": 10}}"#,
+        r#"{"cql": {"batch": 64, "hidden": [64, 64], "log_every": 5, "bc_warmup": 10,
+            "actor_average": 0.1, "snapshot_every": 10}}"#,
     )
     .unwrap();
     let out = dir.join("out");
@@ -76,6 +77,21 @@ fn recordings_to_weight_files_the_runtime_accepts() {
             "{inspect}"
         );
         assert!(inspect.contains("trunk          [64, 64]"), "{inspect}");
+        // Snapshots every 10 steps; the last is the final file.
+        let snap = |step: &str| {
+            std::fs::read(
+                out.join("snapshots")
+                    .join(step)
+                    .join(format!("{role}.rsuw")),
+            )
+        };
+        let (s10, s20) = (snap("10").unwrap(), snap("20").unwrap());
+        assert_ne!(s10, s20, "{role}: the snapshots differ");
+        assert_eq!(
+            s20,
+            std::fs::read(&file).unwrap(),
+            "{role}: the last snapshot is the file"
+        );
         let csv = std::fs::read_to_string(out.join(format!("{role}.csv"))).unwrap();
         let lines: Vec<&str> = csv.lines().collect();
         assert!(lines[0].starts_with("step,q1_loss,q2_loss,cql,bc,actor_loss"));
@@ -153,6 +169,11 @@ fn bad_input_is_refused_with_what_is_wrong() {
             "range.json",
             r#"{"cql": {"gamma": 1.5}}"#,
             "`gamma`: must be in [0, 1)",
+        ),
+        (
+            "average.json",
+            r#"{"cql": {"actor_average": 2}}"#,
+            "`actor_average`: must be in [0, 1]",
         ),
         (
             "reward.json",

@@ -49,6 +49,13 @@ fn the_whole_pipeline_makes_a_policy_that_rsu_serve_runs() {
         assert_eq!(e["episodes"], 3);
         assert!(e["failure_rate_ci95"].is_array());
     }
+    // The file's fields go over the pipeline's defaults: its 20 steps, the pipeline's snapshot
+    // interval (not the offline stage's, which is 0).
+    let used: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("offline.config.json")).unwrap())
+            .unwrap();
+    assert_eq!(used["cql"]["steps"], 20, "{}", used["cql"]);
+    assert_eq!(used["cql"]["snapshot_every"], 1000, "{}", used["cql"]);
     for stage in ["data", "offline", "online"] {
         assert!(out.join(stage).is_dir(), "{stage}/ written");
     }
@@ -92,6 +99,8 @@ fn a_bad_pipeline_configuration_is_refused_by_name() {
         (r#"{"eval_episodes": 0}"#, "eval_episodes"),
         (r#"{"recordngs": 2}"#, "recordngs"),
         (r#"{"online": {"mappo": {"clip": 3}}}"#, "clip"),
+        (r#"{"offline": {"cql": {"stpes": 5}}}"#, "stpes"),
+        (r#"[2]"#, "must be a JSON object"),
     ] {
         let cfg = dir.join("bad.json");
         std::fs::write(&cfg, text).unwrap();

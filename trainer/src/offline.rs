@@ -537,14 +537,15 @@ pub fn role_seed(seed: u64, role: Role) -> u64 {
     runtime::rng::Rng::new(seed ^ (0x0ff1_1e00 + role as u64)).next_u64()
 }
 
-/// Trains one role for `cfg.steps` steps; `progress(step)` is called after every step. Returns
-/// the learner and its log (a row every `log_every` steps and after the last).
+/// Trains one role for `cfg.steps` steps; `progress(step, losses, learner)` is called after
+/// every step. Returns the learner and its log (a row every `log_every` steps and after the
+/// last; the validation scores the actor [`Cql::exported`] would export).
 pub fn train_role(
     role: Role,
     data: &OfflineData,
     cfg: &CqlConfig,
     seed: u64,
-    mut progress: impl FnMut(usize, &Losses),
+    mut progress: impl FnMut(usize, &Losses, &Cql),
 ) -> (Cql, Vec<LogRow>) {
     let train = &data.train[role as usize];
     let val = &data.val[role as usize];
@@ -566,9 +567,9 @@ pub fn train_role(
         }
         let b = train.batch(&rows);
         let losses = learner.update(&b);
-        progress(step, &losses);
+        progress(step, &losses, &learner);
         if step % cfg.log_every == 0 || step == cfg.steps {
-            let (val_action_mse, val_accel_mae) = validate(&learner.actor, val, train);
+            let (val_action_mse, val_accel_mae) = validate(learner.exported(), val, train);
             log.push(LogRow {
                 step,
                 losses,

@@ -87,7 +87,7 @@ fn exported_actor_runs_in_the_runtime_with_the_trainers_outputs() {
         bc_warmup: 10,
         ..CqlConfig::default()
     };
-    let (learner, log) = offline::train_role(Role::Straight, d, &cfg, 5, |_, _| {});
+    let (learner, log) = offline::train_role(Role::Straight, d, &cfg, 5, |_, _, _| {});
     assert_eq!(log.last().unwrap().step, 30);
     let file = offline::export(&learner.actor, Role::Straight, &cfg.hidden);
     let bytes = file.to_bytes().unwrap();
@@ -124,7 +124,7 @@ fn exported_actor_runs_in_the_runtime_with_the_trainers_outputs() {
 fn a_seed_fixes_the_trained_bytes_and_threads_do_not_change_them() {
     let (d, _) = data();
     let run = |seed: u64, threads: usize| {
-        let (l, log) = offline::train_role(Role::Left, d, &small(20, threads), seed, |_, _| {});
+        let (l, log) = offline::train_role(Role::Left, d, &small(20, threads), seed, |_, _, _| {});
         let bytes = offline::export(&l.actor, Role::Left, &[64, 64])
             .to_bytes()
             .unwrap();
@@ -138,6 +138,49 @@ fn a_seed_fixes_the_trained_bytes_and_threads_do_not_change_them() {
 }
 
 #[test]
+fn the_averaged_actor_trails_the_actor_and_is_the_one_exported() {
+    let (d, _) = data();
+    let run = |actor_average: f64| {
+        let cfg = CqlConfig {
+            actor_average,
+            ..small(20, 1)
+        };
+        offline::train_role(Role::Left, d, &cfg, 9, |_, _, _| {}).0
+    };
+    let (off, one, some) = (run(0.0), run(1.0), run(0.05));
+    assert!(off.averaged.is_none());
+    assert!(std::ptr::eq(off.exported(), &off.actor));
+    // Averaging does not feed back: the actor trains the same with and without it.
+    assert_eq!(off.actor.params.data, some.actor.params.data);
+    // Rate 1: the average is the actor after every step.
+    assert_eq!(one.exported().params.data, one.actor.params.data);
+    // A small rate: between the first weights and the trained ones.
+    let first = trainer::cql::Cql::new(
+        small(20, 1),
+        runtime::obs::OBS_DIM,
+        offline::role_seed(9, Role::Left),
+    );
+    let dist = |a: &[f32], b: &[f32]| -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| f64::from(x - y).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let avg = &some.exported().params.data;
+    let (to_first, to_last) = (
+        dist(avg, &first.actor.params.data),
+        dist(avg, &some.actor.params.data),
+    );
+    let span = dist(&first.actor.params.data, &some.actor.params.data);
+    assert!(to_first > 0.0 && to_last > 0.0, "{to_first} {to_last}");
+    assert!(
+        to_first < span && to_last < span,
+        "{to_first} {to_last} {span}"
+    );
+}
+
+#[test]
 fn cloning_before_cql_brings_the_actor_closer_to_the_data() {
     let (d, _) = data();
     let val_mse = |bc_pretrain: usize| {
@@ -146,7 +189,7 @@ fn cloning_before_cql_brings_the_actor_closer_to_the_data() {
             bc_pretrain,
             ..small(1, 1)
         };
-        let (_, log) = offline::train_role(Role::Straight, d, &cfg, 3, |_, _| {});
+        let (_, log) = offline::train_role(Role::Straight, d, &cfg, 3, |_, _, _| {});
         log.last().unwrap().val_action_mse
     };
     let (none, some) = (val_mse(0), val_mse(300));

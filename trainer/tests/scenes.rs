@@ -40,6 +40,30 @@ fn recorded(secs: f64, seed: u64, name: &str, id: u32) -> Recorded {
     }
 }
 
+/// Scene `s` driven open loop by its own estimated actions, in order (then coasting), on the
+/// bicycle model, scored with the default reward weights.
+fn replay_own_actions(
+    s: &scenes::Scene,
+    frames: &[runtime::wire::BevFrame],
+    routes: &runtime::geometry::RouteMap,
+    speed_limit: f64,
+) -> scenes::ReplayResult {
+    let mut k = 0;
+    scenes::replay(
+        s,
+        frames,
+        routes,
+        &RewardWeights::default(),
+        speed_limit,
+        0.1,
+        |_| {
+            let a = s.actions.get(k).copied().unwrap_or([0.0, 0.0]);
+            k += 1;
+            a
+        },
+    )
+}
+
 #[test]
 fn recorded_drives_are_scenes_and_replaying_their_actions_reproduces_them() {
     let Recorded {
@@ -72,12 +96,7 @@ fn recorded_drives_are_scenes_and_replaying_their_actions_reproduces_them() {
         assert!((rewards.iter().sum::<f64>() - human.ret).abs() < 1e-9);
         through += usize::from(human.outcome == ReplayOutcome::Through);
         // Open loop: the estimated actions, in order, through the bicycle model.
-        let mut k = 0;
-        let replayed = scenes::replay(s, &fs, &routes, &w, speed_limit, 0.1, |_| {
-            let a = s.actions.get(k).copied().unwrap_or([0.0, 0.0]);
-            k += 1;
-            a
-        });
+        let replayed = replay_own_actions(s, &fs, &routes, speed_limit);
         if replayed.outcome == ReplayOutcome::Through {
             reproduced += 1;
             let rel = (replayed.ret - human.ret).abs() / human.ret.abs().max(1.0);
@@ -110,7 +129,6 @@ fn perturbed_copies_start_off_the_path_and_rejoin_it() {
         scenes: list,
         ..
     } = recorded(180.0, 13, "perturbed", 5);
-    let w = RewardWeights::default();
     let mut checked = 0;
     let mut slowed = 0;
     for s in &list {
@@ -171,12 +189,7 @@ fn perturbed_copies_start_off_the_path_and_rejoin_it() {
             );
             slowed += 1;
         }
-        let mut k = 0;
-        let replayed = scenes::replay(&p, &fs, &routes, &w, speed_limit, 0.1, |_| {
-            let a = p.actions.get(k).copied().unwrap_or([0.0, 0.0]);
-            k += 1;
-            a
-        });
+        let replayed = replay_own_actions(&p, &fs, &routes, speed_limit);
         assert_ne!(
             replayed.outcome,
             scenes::ReplayOutcome::OffRoad,
@@ -201,7 +214,6 @@ fn restart_copies_set_off_from_a_stop_and_follow_the_recording() {
         scenes: list,
         ..
     } = recorded(240.0, 12, "restart", 6);
-    let w = RewardWeights::default();
     let mut checked = 0;
     for s in list.iter().filter(|s| s.states.len() > 150) {
         let Some(k0) = (0..s.states.len() - 120)
@@ -254,12 +266,7 @@ fn restart_copies_set_off_from_a_stop_and_follow_the_recording() {
                 "step {k}"
             );
         }
-        let mut k = 0;
-        let replayed = scenes::replay(&q, &fs, &routes, &w, speed_limit, 0.1, |_| {
-            let a = q.actions.get(k).copied().unwrap_or([0.0, 0.0]);
-            k += 1;
-            a
-        });
+        let replayed = replay_own_actions(&q, &fs, &routes, speed_limit);
         assert_ne!(
             replayed.outcome,
             scenes::ReplayOutcome::OffRoad,

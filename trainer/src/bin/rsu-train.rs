@@ -304,16 +304,22 @@ fn run_offline(a: &OfflineArgs) -> anyhow::Result<serde_json::Value> {
             label: role.name().to_string(),
             started: t,
         };
-        let (learner, log) = offline::train_role(role, &data, &cfg.cql, a.seed, |step, l| {
-            progress.tick(step, l.q1_loss, l.bc)
+        let mut snapshot_error = None;
+        let (learner, log) = offline::train_role(role, &data, &cfg.cql, a.seed, |step, l, c| {
+            progress.tick(step, l.q1_loss, l.bc);
+            let every = cfg.cql.snapshot_every;
+            if every > 0 && step % every == 0 && snapshot_error.is_none() {
+                let dir = a.out.join("snapshots").join(step.to_string());
+                if let Err(e) = write_actor(&dir, c.exported(), role, &cfg.cql.hidden) {
+                    snapshot_error = Some(e);
+                }
+            }
         });
+        if let Some(e) = snapshot_error {
+            return Err(e);
+        }
         times.push(offline::seconds_since(t));
-        let file = offline::export(&learner.actor, role, &cfg.cql.hidden);
-        let bytes = file
-            .to_bytes()
-            .map_err(|error| offline::OfflineError::Export { role, error })?;
-        let p = a.out.join(format!("{}.rsuw", role.name()));
-        std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))?;
+        write_actor(&a.out, learner.exported(), role, &cfg.cql.hidden)?;
         logs.push((role, log));
     }
     write_outputs(&a.out, &logs)?;
@@ -380,6 +386,21 @@ fn run_offline(a: &OfflineArgs) -> anyhow::Result<serde_json::Value> {
     let json = serde_json::to_string_pretty(&summary)?;
     std::fs::write(a.out.join("summary.json"), json + "\n")?;
     Ok(serde_json::to_value(&summary)?)
+}
+
+/// Writes `actor` as `DIR/ROLE.rsuw`, creating `dir` if needed.
+fn write_actor(
+    dir: &Path,
+    actor: &trainer::cql::Actor<f32>,
+    role: Role,
+    hidden: &[usize],
+) -> anyhow::Result<()> {
+    let bytes = offline::export(actor, role, hidden)
+        .to_bytes()
+        .map_err(|error| offline::OfflineError::Export { role, error })?;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let p = dir.join(format!("{}.rsuw", role.name()));
+    std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))
 }
 
 #[derive(clap::Args)]
@@ -685,15 +706,16 @@ struct AllConfig {
     /// Synthetic recordings to make. The default, 48 of 10 minutes (8 hours), is what the offline
     /// actors need: on the same 3,000 gradient steps per role, 0.5 / 2 / 8 hours of recordings
     /// gave 34.9 / 19.6 / 12.3 % failures at 1 CAV (cross4, 1,000 seeds, safety filter on; a
-    /// second 8-hour run on other recordings 27.2 %) — the actors generalise from more scenes,
-    /// not from more steps (README, "The offline stage"). The offline stage then takes about
-    /// 11 minutes instead of 7.
+    /// second 8-hour run on other recordings 27.2 %; README, "The offline stage").
     recordings: u32,
     /// Minutes of traffic in each.
     minutes: f64,
     /// The junction of the recordings and of the evaluation.
     map: String,
-    /// The offline stage.
+    /// The offline stage: the stage's defaults, but 5,000 gradient steps per role instead of
+    /// 3,000, and the averaged actor written every 1,000 (`offline/snapshots/`). On 8 hours of
+    /// recordings the averaged actor was still improving at 3,000 steps: 71 / 55 / 43 / 29 /
+    /// 21 % failures at 1 CAV after 1,000 … 3,000 (cross4, 1,000 seeds, filter on).
     offline: OfflineConfig,
     /// The online stage.
     online: OnlineConfig,
@@ -707,7 +729,14 @@ impl Default for AllConfig {
             recordings: 48,
             minutes: 10.0,
             map: "cross4".into(),
-            offline: OfflineConfig::default(),
+            offline: OfflineConfig {
+                cql: CqlConfig {
+                    steps: 5000,
+                    snapshot_every: 1000,
+                    ..CqlConfig::default()
+                },
+                ..OfflineConfig::default()
+            },
             online: OnlineConfig::default(),
             eval_episodes: 1000,
         }
@@ -731,6 +760,23 @@ fn commit() -> (String, Option<bool>) {
     (head, dirty)
 }
 
+/// Writes `over` onto `base`: objects field by field, recursively; anything else replaces.
+fn overlay(base: &mut serde_json::Value, over: serde_json::Value) {
+    match (base, over) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(slot) => overlay(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
+    }
+}
+
 fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
     let started = Instant::now();
     // Taken before anything runs, so an edit during the run cannot mislabel it.
@@ -740,7 +786,16 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
         Some(p) => {
             let text = std::fs::read_to_string(p)
                 .with_context(|| format!("cannot read config {}", p.display()))?;
-            serde_json::from_str(&text).with_context(|| format!("config {}", p.display()))?
+            let over: serde_json::Value =
+                serde_json::from_str(&text).with_context(|| format!("config {}", p.display()))?;
+            if !over.is_object() {
+                anyhow::bail!("config {}: must be a JSON object {{…}}", p.display());
+            }
+            // Over the pipeline's own defaults (which differ from the stages' in places), so
+            // `{"offline": {"cql": {"lambda_bc": 1}}}` keeps its 5,000 steps.
+            let mut v = serde_json::to_value(AllConfig::default())?;
+            overlay(&mut v, over);
+            serde_json::from_value(v).with_context(|| format!("config {}", p.display()))?
         }
     };
     if !(1..=99).contains(&cfg.recordings) {
