@@ -184,9 +184,12 @@ fn the_averaged_actor_trails_the_actor_and_is_the_one_exported() {
 fn cloning_before_cql_brings_the_actor_closer_to_the_data() {
     let (d, _) = data();
     let val_mse = |bc_pretrain: usize| {
+        // The actor itself: an average over 300 steps at the default rate would still be
+        // mostly the first weights (averaging has its own test above).
         let cfg = CqlConfig {
             steps: 1,
             bc_pretrain,
+            actor_average: 0.0,
             ..small(1, 1)
         };
         let (_, log) = offline::train_role(Role::Straight, d, &cfg, 3, |_, _, _| {});
