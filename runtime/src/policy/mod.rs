@@ -371,7 +371,15 @@ impl Policy {
             trunk.push(Dense::from_tensors(w, b));
         }
         let head = Dense::from_tensors(tensor(&file, "head.weight")?, tensor(&file, "head.bias")?);
-        let attention = if h.has_attention() {
+        // A branch whose output projection is all zeros adds exactly zero to the trunk (its
+        // inputs are finite: observations are validated and the softmax weights are bounded),
+        // so it is not run: an offline actor, whose branch starts at zero, costs what an MLP
+        // costs. The file still has, and `rsu inspect` still shows, the branch.
+        let zero_out = ["attn.out.weight", "attn.out.bias"].iter().all(|n| {
+            file.tensor(n)
+                .is_some_and(|t| t.data.iter().all(|&v| v == 0.0))
+        });
+        let attention = if h.has_attention() && !zero_out {
             Some(Policy::fold_attention(&file)?)
         } else {
             None
@@ -465,6 +473,12 @@ impl Policy {
     /// The kernel in use.
     pub fn kernel(&self) -> Kernel {
         self.kernel
+    }
+
+    /// Whether the forward pass runs an attention branch: false for a file without one, and for
+    /// one whose branch is identically zero (all-zero output projection), which is skipped.
+    pub fn runs_attention(&self) -> bool {
+        self.attention.is_some()
     }
 
     /// Runs the network on each observation and writes its action. Allocation-free.

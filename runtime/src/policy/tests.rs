@@ -154,6 +154,15 @@ fn zero_output_projection_leaves_the_mlp_policy_unchanged() {
     c.forward(&batch, &mut xc).unwrap();
     assert_eq!(xa, xb);
     assert_ne!(xa, xc, "a non-zero branch does change the actions");
+    // The zero branch is skipped, and the result still equals the reference, which runs it.
+    assert!(!a.runs_attention() && !b.runs_attention() && c.runs_attention());
+    assert!(max_err(&mut a, &zeroed, &batch) <= 1e-5);
+    // Only an all-zero projection is skipped: one non-zero bias entry brings the branch back.
+    let mut one = zeroed.clone();
+    one.tensor_mut("attn.out.bias").unwrap().data[5] = 0.25;
+    let mut d = Policy::new(&one).unwrap();
+    assert!(d.runs_attention());
+    assert!(max_err(&mut d, &one, &batch) <= 1e-5);
 }
 
 #[test]
