@@ -73,7 +73,8 @@ pub struct CavInput<'a> {
     /// Its progress along the movement's path, m.
     pub s: f64,
     /// Road users it perceives (its own sensors or the BEV, per [`Controller::sensing`]),
-    /// excluding itself.
+    /// excluding itself; empty for a BEV controller whose [`Controller::reads_objects`] is
+    /// false.
     pub objects: &'a [Perceived],
     /// Ids of the perceived objects that are CAVs.
     pub cav_ids: &'a [u32],
@@ -92,6 +93,11 @@ pub trait Controller {
     fn sensing(&self) -> Sensing;
     /// Forgets all state (a new episode on `map`).
     fn reset(&mut self, map: &Map);
+    /// Whether [`Controller::act`] reads [`CavInput::objects`]. A BEV controller that decides
+    /// on the frame itself says no, and the runner does not build the lists.
+    fn reads_objects(&self) -> bool {
+        true
+    }
     /// The RSU's BEV frame of this step (called before [`Controller::act`] when
     /// [`Controller::sensing`] is [`Sensing::Bev`]). Controllers that decide on the frame
     /// itself — the runtime in-process, or over iceoryx2 in SIL — answer it here.

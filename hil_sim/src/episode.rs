@@ -153,6 +153,16 @@ impl Setup {
             cfg,
         }
     }
+
+    /// The same setup with its own copy of the map and movement facts (nothing shared with
+    /// `self`), for a thread of its own: see [`run_many`].
+    pub fn private_copy(&self) -> Setup {
+        Setup {
+            map: Arc::new(Map::clone(&self.map)),
+            info: Arc::new(Vec::clone(&self.info)),
+            cfg: self.cfg.clone(),
+        }
+    }
 }
 
 /// A seed for a sub-stream (`splitmix64` of seed and stream number).
@@ -204,12 +214,19 @@ pub fn run_inspect(
     controller.reset(map);
     let mut frame = BevFrame::EMPTY;
     let mut views: Vec<Vec<Perceived>> = vec![Vec::new(); cavs];
+    // Per-step buffers, kept across steps so that a step allocates (almost) nothing.
+    let mut ids: Vec<u32> = Vec::with_capacity(cavs);
+    let mut bev_objs: Vec<Perceived> = Vec::new();
+    let mut own: Vec<Vec<Perceived>> = vec![Vec::new(); cavs];
+    let mut active: Vec<usize> = Vec::with_capacity(cavs);
+    let mut out = vec![[0.0f64; 2]; cavs];
     let mut cmds = vec![[0.0f64; 2]; cavs];
     let mut controls = vec![[-2.5f64, 0.0]; cavs];
     let mut hidden_at_decision = false;
     let mut decided = false;
     let rsu = controller.placement() == Placement::Rsu;
     let use_bev = controller.sensing() == Sensing::Bev;
+    let bev_lists = use_bev && controller.reads_objects();
     let outcome = loop {
         let step = world.steps;
         let t = world.t;
@@ -219,8 +236,17 @@ pub fn run_inspect(
             bev.frame(&world, &live, &mut frame);
             controller.bev_frame(&frame);
         }
+        // Whether CAV 0 reaches its decision point (10 m before its stop line) now.
+        let deciding = !decided
+            && world.cav_vehicle(0).is_some_and(|v| {
+                v.s + v.params.length / 2.0 >= map.movements[v.movement].s_stop - 10.0
+            });
         // Onboard views of every active CAV (the rule's input, and the occlusion statistics).
-        let mut ids = Vec::new();
+        // A BEV controller never reads them, and the statistics only need the first time each
+        // road user is seen, so for it the road users already seen are not checked again
+        // (the same statistics, without most of the sight lines) — except for CAV 0's full
+        // view at its decision point.
+        ids.clear();
         for n in 0..cavs {
             views[n].clear();
             let Some(v) = world.cav_vehicle(n) else {
@@ -230,28 +256,31 @@ pub fn run_inspect(
                 continue;
             }
             ids.push(v.id);
-            sensors::onboard_view(&world, v.id, &mut views[n]);
+            if use_bev && !(n == 0 && deciding) {
+                let known = &seen[n];
+                sensors::onboard_view_skipping(
+                    &world,
+                    v.id,
+                    |id| known.contains_key(&id),
+                    &mut views[n],
+                );
+            } else {
+                sensors::onboard_view(&world, v.id, &mut views[n]);
+            }
             for o in &views[n] {
                 seen[n].entry(o.id).or_insert(t);
             }
         }
-        if !decided {
-            if let Some(v) = world.cav_vehicle(0) {
-                let m = &map.movements[v.movement];
-                if v.s + v.params.length / 2.0 >= m.s_stop - 10.0 {
-                    decided = true;
-                    hidden_at_decision = hidden_conflict(&world, 0, &views[0]);
-                }
-            }
+        if deciding {
+            decided = true;
+            hidden_at_decision = hidden_conflict(&world, 0, &views[0]);
         }
         // Controller inputs.
-        let bev_objs: Vec<Perceived> = if use_bev {
-            frame.objects().iter().map(Perceived::from_bev).collect()
-        } else {
-            Vec::new()
-        };
-        let mut own: Vec<Vec<Perceived>> = Vec::new();
-        let mut active = Vec::new();
+        bev_objs.clear();
+        if bev_lists {
+            bev_objs.extend(frame.objects().iter().map(Perceived::from_bev));
+        }
+        active.clear();
         for (n, view) in views.iter_mut().enumerate() {
             let Some(v) = world.cav_vehicle(n) else {
                 continue;
@@ -259,12 +288,15 @@ pub fn run_inspect(
             if world.cavs[n].exited_at.is_some() {
                 continue;
             }
+            let objs = &mut own[active.len()];
+            objs.clear();
+            if bev_lists {
+                objs.extend(bev_objs.iter().filter(|o| o.id != v.id).copied());
+            } else if !use_bev {
+                // The view moves to the controller's input (an empty buffer takes its place).
+                std::mem::swap(objs, view);
+            }
             active.push(n);
-            own.push(if use_bev {
-                bev_objs.iter().filter(|o| o.id != v.id).copied().collect()
-            } else {
-                std::mem::take(view)
-            });
         }
         let inputs: Vec<CavInput<'_>> = active
             .iter()
@@ -284,8 +316,9 @@ pub fn run_inspect(
                 })
             })
             .collect();
-        let mut out = vec![[0.0f64; 2]; inputs.len()];
-        controller.act(t, map, &setup.info, &inputs, &mut out);
+        let out = &mut out[..inputs.len()];
+        out.fill([0.0; 2]);
+        controller.act(t, map, &setup.info, &inputs, out);
         for (c, o) in inputs.iter().zip(out.iter()) {
             cmds[c.index] = *o;
         }
@@ -615,8 +648,13 @@ pub fn run_many(
                 .map(|(ctl, k)| {
                     let p = &p;
                     s.spawn(move || {
+                        // A copy of the map per thread: the worlds clone and drop their `Arc`s
+                        // all the time, and a reference count written from both cores (on the
+                        // cache line next to the map's first fields) cost a third of the second
+                        // thread's speed.
+                        let own = setup.private_copy();
                         let indices = (k..episodes).step_by(threads as usize);
-                        run_share(setup, ctl.as_mut(), cavs, seed, indices, p)
+                        run_share(&own, ctl.as_mut(), cavs, seed, indices, p)
                     })
                 })
                 .collect();

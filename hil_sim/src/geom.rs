@@ -83,11 +83,24 @@ impl std::fmt::Display for PolylineError {
 
 impl std::error::Error for PolylineError {}
 
+/// The segments of a [`Polyline`] between two arc lengths ([`Polyline::window`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Window(usize, usize);
+
 /// A centre line with cumulative arc length.
+///
+/// Besides the points it keeps, per segment, its heading and a disc that holds it (centre at
+/// the midpoint, radius half the length), so that a projection skips the segments that cannot
+/// hold the nearest point. Both are functions of the points, so they change no result: the
+/// projection visits the remaining segments in the same order with the same arithmetic.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Polyline {
     pts: Vec<P2>,
     s: Vec<f64>,
+    /// Heading of segment `i` (`heading(pts[i], pts[i + 1])`).
+    headings: Vec<f64>,
+    /// Midpoint and half length of segment `i`.
+    discs: Vec<(P2, f64)>,
 }
 
 impl Polyline {
@@ -111,7 +124,17 @@ impl Polyline {
         if pts.len() < 2 {
             return Err(PolylineError::TooFewPoints);
         }
-        Ok(Polyline { pts, s })
+        let headings = pts.windows(2).map(|w| heading(w[0], w[1])).collect();
+        let discs = pts
+            .windows(2)
+            .map(|w| (scale(add(w[0], w[1]), 0.5), dist(w[0], w[1]) / 2.0))
+            .collect();
+        Ok(Polyline {
+            pts,
+            s,
+            headings,
+            discs,
+        })
     }
 
     /// The points.
@@ -143,8 +166,7 @@ impl Polyline {
 
     /// Heading of the segment at arc length `s` (clamped).
     pub fn heading_at(&self, s: f64) -> f64 {
-        let i = self.segment_at(s);
-        heading(self.pts[i], self.pts[i + 1])
+        self.headings[self.segment_at(s)]
     }
 
     /// Nearest point: `(s, lateral)`, lateral positive to the left of travel.
@@ -158,9 +180,49 @@ impl Polyline {
         self.project_segments(p, self.segment_at(lo), self.segment_at(hi))
     }
 
+    /// The segments that [`project_near`](Self::project_near)`(_, lo, hi)` searches, for
+    /// projecting many points onto the same part of the line
+    /// ([`project_window_within`](Self::project_window_within)).
+    pub fn window(&self, lo: f64, hi: f64) -> Window {
+        Window(self.segment_at(lo), self.segment_at(hi))
+    }
+
+    /// [`project_near`](Self::project_near) on `window`'s segments for a caller that only
+    /// wants points within `max_lateral` of the line: the same `(s, lateral)` when
+    /// `|lateral| ≤ max_lateral`, `None` when it is certainly larger (and may be either when
+    /// within 1 µm above). Cheaper: the segments farther than `max_lateral` are not projected.
+    pub fn project_window_within(
+        &self,
+        p: P2,
+        window: Window,
+        max_lateral: f64,
+    ) -> Option<(f64, f64)> {
+        let limit = max_lateral + 1e-6;
+        self.project_from(p, window.0, window.1, limit * limit)
+    }
+
     fn project_segments(&self, p: P2, i0: usize, i1: usize) -> (f64, f64) {
-        let mut best = (f64::INFINITY, 0.0, 0.0);
+        self.project_from(p, i0, i1, f64::INFINITY)
+            .unwrap_or((0.0, 0.0))
+    }
+
+    /// The nearest point of segments `i0 ..= i1` closer than `sqrt(limit2)`, visiting them in
+    /// order (the first of equally near ones wins).
+    fn project_from(&self, p: P2, i0: usize, i1: usize, limit2: f64) -> Option<(f64, f64)> {
+        // (squared distance, s, lateral) of the nearest point so far, and its distance.
+        let mut best = (limit2, f64::NAN, f64::NAN);
+        let mut best_d = limit2.sqrt();
+        let mut found = false;
         for i in i0..=i1 {
+            // Every point of segment i is at least |p − mid| − half from p. If that exceeds
+            // the best distance so far (by a margin far above the rounding of either), the
+            // segment cannot replace the best (strict `<` below) and is skipped.
+            let (mid, half) = self.discs[i];
+            let reach = half + best_d + 1e-7;
+            let dm = sub(p, mid);
+            if dot(dm, dm) > reach * reach {
+                continue;
+            }
             let (a, b) = (self.pts[i], self.pts[i + 1]);
             let d = sub(b, a);
             let len2 = dot(d, d);
@@ -168,11 +230,13 @@ impl Polyline {
             let c = add(a, scale(d, t));
             let d2 = dot(sub(p, c), sub(p, c));
             if d2 < best.0 {
-                let lat = d2.sqrt().copysign(cross(d, sub(p, a)));
+                best_d = d2.sqrt();
+                let lat = best_d.copysign(cross(d, sub(p, a)));
                 best = (d2, self.s[i] + t * len2.sqrt(), lat);
+                found = true;
             }
         }
-        (best.1, best.2)
+        found.then_some((best.1, best.2))
     }
 
     /// The same line resampled to points every `step` m or less (ends kept), at most `max`
@@ -234,6 +298,27 @@ impl Polyline {
 pub fn half_extent_across(along: f64, heading: f64, hl: f64, hw: f64) -> f64 {
     let d = heading - along;
     hl * d.sin().abs() + hw * d.cos().abs()
+}
+
+/// The bounding box `[min x, min y, max x, max y]` of `points` (empty: an inverted box that
+/// nothing is inside).
+pub fn bounding_box(points: &[P2]) -> [f64; 4] {
+    points.iter().fold(
+        [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ],
+        |b, p| {
+            [
+                b[0].min(p[0]),
+                b[1].min(p[1]),
+                b[2].max(p[0]),
+                b[3].max(p[1]),
+            ]
+        },
+    )
 }
 
 /// Whether segments `a0–a1` and `b0–b1` intersect (touching counts).
@@ -391,6 +476,83 @@ mod tests {
         assert_eq!(
             Polyline::new(&[[1.0, f64::NAN], [1.0, 1.0]]),
             Err(PolylineError::NonFinite)
+        );
+    }
+
+    /// The projection as first written: every segment of the window, in order.
+    fn project_brute(l: &Polyline, p: P2, lo: f64, hi: f64) -> (f64, f64) {
+        let pts = l.points();
+        let mut best = (f64::INFINITY, 0.0, 0.0);
+        for i in l.segment_at(lo)..=l.segment_at(hi) {
+            let (a, b) = (pts[i], pts[i + 1]);
+            let d = sub(b, a);
+            let len2 = dot(d, d);
+            let t = (dot(sub(p, a), d) / len2).clamp(0.0, 1.0);
+            let c = add(a, scale(d, t));
+            let d2 = dot(sub(p, c), sub(p, c));
+            if d2 < best.0 {
+                let lat = d2.sqrt().copysign(cross(d, sub(p, a)));
+                best = (d2, l.s[i] + t * len2.sqrt(), lat);
+            }
+        }
+        (best.1, best.2)
+    }
+
+    #[test]
+    fn skipping_projection_equals_the_brute_force_one_bit_for_bit() {
+        let mut rng = runtime::rng::Rng::new(31);
+        let mut within_hits = 0;
+        for case in 0..400 {
+            // Random walks with short and long segments, sometimes folding back on themselves.
+            let n = 2 + (case % 40);
+            let mut p = [rng.range(-300.0, 300.0), rng.range(-300.0, 300.0)];
+            let mut h = rng.range(-3.2, 3.2);
+            let mut pts = vec![p];
+            for _ in 1..n {
+                h += rng.range(-1.5, 1.5);
+                let len = if rng.uniform() < 0.2 {
+                    rng.range(20.0, 90.0)
+                } else {
+                    rng.range(0.5, 4.0)
+                };
+                p = add(p, scale(unit(h), len));
+                pts.push(p);
+            }
+            let l = Polyline::new(&pts).unwrap();
+            for _ in 0..50 {
+                let q = add(
+                    l.point_at(rng.range(-5.0, l.length() + 5.0)),
+                    [rng.range(-12.0, 12.0), rng.range(-12.0, 12.0)],
+                );
+                let lo = rng.range(-10.0, l.length());
+                let hi = lo + rng.range(0.0, 80.0);
+                let brute = project_brute(&l, q, lo, hi);
+                let fast = l.project_near(q, lo, hi);
+                assert_eq!(brute.0.to_bits(), fast.0.to_bits(), "case {case}: s");
+                assert_eq!(brute.1.to_bits(), fast.1.to_bits(), "case {case}: lateral");
+                let max_lat = rng.range(0.0, 6.0);
+                match l.project_window_within(q, l.window(lo, hi), max_lat) {
+                    Some(w) => {
+                        assert!(brute.1.abs() <= max_lat + 1e-6);
+                        assert_eq!(
+                            (w.0.to_bits(), w.1.to_bits()),
+                            (fast.0.to_bits(), fast.1.to_bits())
+                        );
+                        within_hits += 1;
+                    }
+                    None => assert!(brute.1.abs() > max_lat, "case {case}: missed a near point"),
+                }
+            }
+        }
+        // Both outcomes were exercised.
+        assert!(within_hits > 1000 && within_hits < 19_000, "{within_hits}");
+        // Cached headings equal the computed ones.
+        let l = Polyline::new(&[[0.0, 0.0], [3.0, 4.0], [3.0, 9.0]]).unwrap();
+        assert_eq!(l.heading_at(1.0), heading([0.0, 0.0], [3.0, 4.0]));
+        assert_eq!(l.heading_at(7.0), heading([3.0, 4.0], [3.0, 9.0]));
+        assert_eq!(
+            bounding_box(&[[1.0, -2.0], [-3.0, 5.0], [0.5, 0.5]]),
+            [-3.0, -2.0, 1.0, 5.0]
         );
     }
 

@@ -138,6 +138,16 @@ pub struct Crosswalk {
 pub struct Building {
     /// Footprint polygon, counter-clockwise.
     pub polygon: Vec<P2>,
+    /// The polygon's bounding box `[min x, min y, max x, max y]` (for sight-line tests).
+    pub bbox: [f64; 4],
+}
+
+impl Building {
+    /// A building with this footprint (counter-clockwise).
+    pub fn new(polygon: Vec<P2>) -> Building {
+        let bbox = geom::bounding_box(&polygon);
+        Building { polygon, bbox }
+    }
 }
 
 /// A junction with everything the plant needs.
@@ -691,14 +701,12 @@ pub mod builtin {
                 continue; // reflex sector: open ground
             }
             let l = BUILDING_DEPTH_M;
-            buildings.push(Building {
-                polygon: vec![
-                    corner,
-                    geom::add(corner, geom::scale(ua, l)),
-                    geom::add(corner, geom::add(geom::scale(ua, l), geom::scale(ub, l))),
-                    geom::add(corner, geom::scale(ub, l)),
-                ],
-            });
+            buildings.push(Building::new(vec![
+                corner,
+                geom::add(corner, geom::scale(ua, l)),
+                geom::add(corner, geom::add(geom::scale(ua, l), geom::scale(ub, l))),
+                geom::add(corner, geom::scale(ub, l)),
+            ]));
         }
         let mut map = Map {
             name: name.to_string(),

@@ -268,22 +268,6 @@ impl Bev {
     }
 }
 
-fn aabb(poly: &[P2]) -> [f64; 4] {
-    let mut b = [
-        f64::INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::NEG_INFINITY,
-    ];
-    for p in poly {
-        b[0] = b[0].min(p[0]);
-        b[1] = b[1].min(p[1]);
-        b[2] = b[2].max(p[0]);
-        b[3] = b[3].max(p[1]);
-    }
-    b
-}
-
 /// Whether the sight line `a–b` is blocked by a building or by a vehicle other than those with
 /// ids in `except`.
 pub fn sight_blocked(world: &World, a: P2, b: P2, except: [u32; 2]) -> bool {
@@ -294,7 +278,7 @@ pub fn sight_blocked(world: &World, a: P2, b: P2, except: [u32; 2]) -> bool {
         a[1].max(b[1]),
     ];
     for bld in &world.map.buildings {
-        let bb = aabb(&bld.polygon);
+        let bb = bld.bbox;
         if bb[0] > seg[2] || bb[2] < seg[0] || bb[1] > seg[3] || bb[3] < seg[1] {
             continue;
         }
@@ -362,13 +346,24 @@ fn sees(
 
 /// What vehicle `observer` sees with its own sensors (module docs), into `out` (cleared first).
 pub fn onboard_view(world: &World, observer: u32, out: &mut Vec<Perceived>) {
+    onboard_view_skipping(world, observer, |_| false, out)
+}
+
+/// [`onboard_view`] without the road users whose id `skip` accepts (they are not checked, and
+/// not in `out`).
+pub fn onboard_view_skipping(
+    world: &World,
+    observer: u32,
+    skip: impl Fn(u32) -> bool,
+    out: &mut Vec<Perceived>,
+) {
     out.clear();
     let Some(me) = world.vehicles.iter().find(|v| v.id == observer) else {
         return;
     };
     let (from, heading) = (me.k.pos, me.k.heading);
     for v in &world.vehicles {
-        if v.id == observer {
+        if v.id == observer || skip(v.id) {
             continue;
         }
         if sees(world, observer, from, heading, &v.obb(), v.id) {
@@ -376,12 +371,12 @@ pub fn onboard_view(world: &World, observer: u32, out: &mut Vec<Perceived>) {
         }
     }
     for &(id, car) in &world.parked {
-        if sees(world, observer, from, heading, &car, id) {
+        if !skip(id) && sees(world, observer, from, heading, &car, id) {
             out.push(Perceived::of_parked(id, &car));
         }
     }
     for p in &world.peds {
-        if sees(world, observer, from, heading, &p.obb(), p.id) {
+        if !skip(p.id) && sees(world, observer, from, heading, &p.obb(), p.id) {
             out.push(Perceived::of_pedestrian(p));
         }
     }

@@ -106,6 +106,9 @@ impl Controller for InProcess {
     fn reset(&mut self, _map: &Map) {
         self.fresh = false;
     }
+    fn reads_objects(&self) -> bool {
+        false
+    }
     fn bev_frame(&mut self, frame: &BevFrame) {
         self.core.process(frame, &mut self.answer);
         self.fresh = true;
@@ -292,6 +295,9 @@ impl Controller for SilLink {
     }
     fn reset(&mut self, _map: &Map) {
         self.answer = None;
+    }
+    fn reads_objects(&self) -> bool {
+        false
     }
     fn bev_frame(&mut self, frame: &BevFrame) {
         self.map_id = frame.map_id;

@@ -1537,7 +1537,7 @@ fn place_buildings(net: &Net<'_>, roads: &[Road], map: &Map) -> Vec<Building> {
                 geom::add(corner, geom::scale(vb, lb)),
             ];
             if clear(&polygon, &obstacles) {
-                out.push(Building { polygon });
+                out.push(Building::new(polygon));
                 break;
             }
         }

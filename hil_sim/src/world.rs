@@ -885,13 +885,20 @@ impl World {
         let v = &self.vehicles[i];
         let path = &self.map.movements[v.movement].path;
         let mut best = (f64::INFINITY, 0.0);
+        let ahead = path.window(v.s, v.s + 60.0);
         for (j, o) in self.vehicles.iter().enumerate() {
             if j == i || geom::dist(o.k.pos, v.k.pos) > 60.0 {
                 continue;
             }
-            let (so, lat) = path.project_near(o.k.pos, v.s, v.s + 60.0);
+            // Only road users within `reach` of the path can pass the lateral test below
+            // (`across` ≤ hl + hw), so the others are not projected.
+            let reach = v.params.width / 2.0 + (o.params.length + o.params.width) / 2.0 + 0.3;
+            let Some((so, lat)) = path.project_window_within(o.k.pos, ahead, reach) else {
+                continue;
+            };
+            let path_heading = path.heading_at(so);
             let across = geom::half_extent_across(
-                path.heading_at(so),
+                path_heading,
                 o.k.heading,
                 o.params.length / 2.0,
                 o.params.width / 2.0,
@@ -899,7 +906,7 @@ impl World {
             if so <= v.s + 0.1 || lat.abs() > v.params.width / 2.0 + across + 0.3 {
                 continue;
             }
-            let rel = geom::wrap(o.k.heading - path.heading_at(so));
+            let rel = geom::wrap(o.k.heading - path_heading);
             let along_gap = so - v.s - v.params.length / 2.0;
             if rel.cos() < FRAC_1_SQRT_2 && (o.k.speed > 0.5 || along_gap > 8.0) {
                 // Crossing traffic is not followed (stopping behind a crossing car's position
@@ -908,22 +915,26 @@ impl World {
                 continue;
             }
             let along = geom::half_extent_across(
-                path.heading_at(so) + std::f64::consts::FRAC_PI_2,
+                path_heading + std::f64::consts::FRAC_PI_2,
                 o.k.heading,
                 o.params.length / 2.0,
                 o.params.width / 2.0,
             );
             let gap = so - v.s - v.params.length / 2.0 - along;
             if gap < best.0 {
-                let along = o.k.speed * geom::wrap(o.k.heading - path.heading_at(so)).cos();
+                let along = o.k.speed * geom::wrap(o.k.heading - path_heading).cos();
                 best = (gap, along);
             }
         }
+        let ahead = path.window(v.s, v.s + 40.0);
         for p in &self.peds {
             if geom::dist(p.pos, v.k.pos) > 40.0 {
                 continue;
             }
-            let (sp, lat) = path.project_near(p.pos, v.s, v.s + 40.0);
+            let reach = v.params.width / 2.0 + PED_HALF_M + 0.2;
+            let Some((sp, lat)) = path.project_window_within(p.pos, ahead, reach) else {
+                continue;
+            };
             // Only a walker in front of the bumper is a leader; one beside the vehicle or its
             // corner waits for it (otherwise each would wait for the other).
             let gap = sp - v.s - v.params.length / 2.0 - PED_HALF_M;

@@ -293,3 +293,36 @@ fn parked_cars_hide_crossing_traffic_and_can_be_hit() {
     w.check_collisions();
     assert_eq!(w.collision.map(|c| (c.a, c.b)), Some((v, pid)));
 }
+
+#[test]
+fn a_view_skipping_known_road_users_is_the_full_view_without_them() {
+    // Busy scenes (traffic, walkers, parked cars) on a map with buildings: for every vehicle
+    // as observer, skipping a set of ids gives exactly the full view minus those ids, in the
+    // same order. The episode loop relies on it for BEV controllers (`episode::run`).
+    let map = map::load("cross4").unwrap();
+    let cfg = SimConfig::default();
+    let mut compared = 0;
+    for seed in [3u64, 11] {
+        let mut w = world(map.clone());
+        w.load_schedule(hil_sim::scenario::generate(&map, &cfg, 3, seed));
+        let (mut full, mut part) = (Vec::new(), Vec::new());
+        for step in 0..400 {
+            w.step(&[[0.5, 0.0]; 3]);
+            if step % 20 != 0 {
+                continue;
+            }
+            for v in &w.vehicles {
+                sensors::onboard_view(&w, v.id, &mut full);
+                let skip = |id: u32| id % 3 == (step / 20) as u32 % 3;
+                sensors::onboard_view_skipping(&w, v.id, skip, &mut part);
+                let expect: Vec<_> = full.iter().filter(|o| !skip(o.id)).copied().collect();
+                assert_eq!(part, expect, "seed {seed} step {step} observer {}", v.id);
+                compared += full.len();
+            }
+        }
+    }
+    assert!(
+        compared > 200,
+        "only {compared} perceived road users compared"
+    );
+}
