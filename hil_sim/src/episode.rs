@@ -649,9 +649,8 @@ pub fn run_many(
                     let p = &p;
                     s.spawn(move || {
                         // A copy of the map per thread: the worlds clone and drop their `Arc`s
-                        // all the time, and a reference count written from both cores (on the
-                        // cache line next to the map's first fields) cost a third of the second
-                        // thread's speed.
+                        // all the time, and a shared reference count (on the cache line next to
+                        // the map's first fields) would be written from both cores.
                         let own = setup.private_copy();
                         let indices = (k..episodes).step_by(threads as usize);
                         run_share(&own, ctl.as_mut(), cavs, seed, indices, p)
