@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# Issue 6's Table I: every row the README shows, as markdown table rows on stdout.
+# Ours: `rsu-train eval` (the deployed code path) with the safety filter on and off, 1 / 2 / 3
+# CAVs on cross4, and 3 CAVs on each unseen map; the baselines: `hil-sim episodes` with `rule`,
+# `rule-bev` and `aim`, 1 / 2 / 3 CAVs on cross4. The same seeds 1..EPISODES for every row.
+# Environment: WEIGHTS (weights/default), EPISODES (10000), ROWS (all | ours | baselines).
+# Needs ../shared/maps for the CARLA rows (skipped with a message when absent) and python3.
+# About 12 minutes for the ours rows at 10,000 episodes on this 2-core machine, 6 for the
+# baselines.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+weights=${WEIGHTS:-weights/default}
+episodes=${EPISODES:-10000}
+rows=${ROWS:-all}
+case "$rows" in all | ours | baselines) ;; *) echo "ROWS must be all, ours or baselines" >&2; exit 2 ;; esac
+cargo build --release -q -p trainer -p hil_sim
+out=$(mktemp -d)
+trap 'rm -rf "$out"' EXIT
+n=0
+row() { # LABEL MAP_LABEL CAVS -- COMMAND...
+    local label=$1 map=$2 cavs=$3
+    shift 4
+    n=$((n + 1))
+    "$@" --json > "$out/$n.json"
+    printf '%s\t%s\t%s\n' "$label" "$map" "$cavs" > "$out/$n.label"
+}
+if [ "$rows" != baselines ]; then
+    for filter in on off; do
+        for cavs in 1 2 3; do
+            if [ $filter = on ]; then label="ours (safety filter on)"; extra=(); else label="ours, no filter"; extra=(--no-safety); fi
+            row "$label" cross4 "$cavs" -- target/release/rsu-train eval --weights "$weights" \
+                --map cross4 --cavs "$cavs" --episodes "$episodes" --seed 1 "${extra[@]}"
+        done
+    done
+    row "ours (filter on), unseen" skew 3 -- target/release/rsu-train eval --weights "$weights" \
+        --map skew --cavs 3 --episodes "$episodes" --seed 1
+    for town in Town05:396 Town07:169; do
+        net=../shared/maps/carla/${town%%:*}.net.xml
+        if [ -f "$net" ]; then
+            row "ours (filter on), unseen" "${town%%:*} junction ${town##*:}" 3 -- \
+                target/release/rsu-train eval --weights "$weights" --map "$net:${town##*:}" \
+                --cavs 3 --episodes "$episodes" --seed 1
+        else
+            echo "skipping ${town}: $net not found" >&2
+        fi
+    done
+fi
+if [ "$rows" != ours ]; then
+    for controller in rule rule-bev aim; do
+        for cavs in 1 2 3; do
+            row "\`$controller\`" cross4 "$cavs" -- target/release/hil-sim episodes \
+                --controller "$controller" --map cross4 --cavs "$cavs" --episodes "$episodes" \
+                --seed 1 --threads 2
+        done
+    done
+fi
+python3 - "$out" "$n" <<'EOF'
+import json, sys
+out, n = sys.argv[1], int(sys.argv[2])
+print("| policy | map | CAVs | failure rate [95 % CI] | collisions | off road | timeouts | mean travel time | TTC p5 |")
+print("|---|---|---:|---|---:|---:|---:|---:|---:|")
+for i in range(1, n + 1):
+    label, map_, cavs = open(f"{out}/{i}.label").read().rstrip("\n").split("\t")
+    r = json.load(open(f"{out}/{i}.json"))
+    lo, hi = r["failure_rate_ci95"]
+    k = r["failure_kinds"]
+    travel = r.get("mean_travel_time_s")
+    travel = "–" if travel is None or travel != travel else f"{travel:.1f} s ± {r['mean_travel_time_ci95_half_s']:.1f}"
+    ttc = r.get("min_ttc_p5")
+    ttc = "–" if ttc is None or ttc != ttc else f"{ttc:.2f} s"
+    print(f"| {label} | {map_} | {cavs} | {100 * r['failure_rate']:.2f} % [{100 * lo:.2f}, {100 * hi:.2f}]"
+          f" | {k['collision']:,} | {k['off_road']:,} | {k['timeout']:,} | {travel} | {ttc} |")
+EOF
