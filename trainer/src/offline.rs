@@ -120,13 +120,16 @@ pub struct DataConfig {
     pub along_m: f64,
     /// Time over which that displacement blends back, s.
     pub blend_s: f64,
-    /// Largest speed offset of a copy at its start, m/s (uniform in ±). Off by default: with
-    /// ±3 m/s the cloned policy stopped short of the junction less often, but left the road
-    /// more (session 7, 1,000 seeds of cross4 with 1 CAV, safety filter on: 43.8 % [40.8, 46.9]
-    /// failures with 39 timeouts and 312 off the road, against 34.9 % [32.0, 37.9] with 72 and
-    /// 218 without it, the same random draws otherwise).
+    /// Largest speed offset of a copy at its start, m/s (uniform in ±). The CAVs enter at
+    /// 7–11 m/s where the recorded drivers cruise at 12–16 m/s unless they are braking for
+    /// something, so a clone without these copies brakes a CAV on an empty approach. Session 12
+    /// (8 hours of recordings, seed 1, 1 / 2 / 3 CAVs on cross4, seeds 20,001–21,000, filter
+    /// on): 13.0 / 32.6 / 52.9 % failures with 0, 8.1 / 22.6 / 41.6 % with ±3, 4.4 / 17.6 /
+    /// 38.5 % with ±5 (the default) and 6.3 / 19.3 / 36.0 % with ±6. Session 7 had found ±3
+    /// worse, on 30 minutes of recordings and before the averaged actor and balanced cloning.
     pub speed_mps: f64,
-    /// Time over which the speed offset blends back, s.
+    /// Time over which the speed offset blends back, s. Longer is worse: 10 s with ±5 m/s
+    /// failed 14.7 / 35.5 / 57.2 % on the seeds above.
     pub speed_blend_s: f64,
     /// Restart copies of every training scene: each starts standing still at a random step
     /// where the recorded driver was moving (at least [`RESTART_MIN_SPEED_MPS`]) with its wheels
@@ -156,7 +159,7 @@ impl Default for DataConfig {
             blend_m: 20.0,
             along_m: 3.0,
             blend_s: 3.0,
-            speed_mps: 0.0,
+            speed_mps: 5.0,
             speed_blend_s: 6.0,
             restarts: 0,
         }
