@@ -156,7 +156,12 @@ pub struct MappoConfig {
     pub epochs: usize,
     /// Transitions per minibatch.
     pub minibatch: usize,
-    /// Actors' Adam learning rate.
+    /// Actors' Adam learning rate. Small, because the actors start from the offline ones and the
+    /// task is to keep what they know: session 12, from `rsu-train all --seed 1`'s offline
+    /// actors with its configuration otherwise, the deployed policy at 1 / 2 / 3 CAVs (cross4,
+    /// seeds 20,001–21,000, filter on) failed 4.4 / 17.6 / 38.5 % with 1e-4 and 3e-5 (model
+    /// selection kept the offline actors both times) and 4.4 / 15.3 / 31.3 % with 1e-5 (it
+    /// took the actors of episode 2,304).
     pub actor_lr: f64,
     /// Critic's Adam learning rate.
     pub critic_lr: f64,
@@ -253,7 +258,7 @@ impl Default for MappoConfig {
             clip: 0.2,
             epochs: 5,
             minibatch: 512,
-            actor_lr: 1e-4,
+            actor_lr: 1e-5,
             critic_lr: 5e-4,
             lr_decay: true,
             entropy_coef: 0.001,
