@@ -20,13 +20,8 @@ fn main() {
     let map_name = args.get(3).map(String::as_str).unwrap_or("cross4");
     let cavs: usize = args.get(4).and_then(|s| s.parse().ok()).unwrap_or(1);
     let m = map::load(map_name).unwrap_or_else(|e| panic!("{e}"));
-    let mut cfg = SimConfig::default();
-    if args.get(5).map(String::as_str) == Some("empty") {
-        cfg.traffic.major_rate_vph = 0.0;
-        cfg.traffic.minor_rate_vph = 0.0;
-        cfg.pedestrians.rate_per_crosswalk_ph = 0.0;
-        cfg.scenario.conflict_share = 0.0;
-    }
+    let empty = args.get(5).map(String::as_str) == Some("empty");
+    let cfg = SimConfig::default().with_traffic_scaled(if empty { 0.0 } else { 1.0 });
     let setup = Setup::new(m.clone(), cfg);
     let mut ctl: Box<dyn controllers::Controller + Send> = match name.split_once(':') {
         Some((kind @ ("policy" | "policy-raw"), dir)) => Box::new(

@@ -13,20 +13,16 @@ use hil_sim::config::SimConfig;
 use hil_sim::controllers::{CavInput, Controller, Placement, Sensing};
 use hil_sim::episode::{self, Setup};
 use hil_sim::map::{self, Map};
+use hil_sim::sil::InProcess;
 use hil_sim::world::MovementInfo;
-use runtime::controller::Controller as Core;
-use runtime::geometry::RouteMap;
-use runtime::safety::SafetyConfig;
 use runtime::wire::{flags, BevFrame, CavCommand, CommandFrame};
 
 /// The runtime three times over on each frame: filter on (drives the CAVs), filter off, and
 /// filter off on the CAVs alone.
 struct Traced {
-    on: Core<RouteMap>,
-    off: Core<RouteMap>,
-    sent: CommandFrame,
-    raw: CommandFrame,
-    alone: CommandFrame,
+    on: InProcess,
+    off: InProcess,
+    alone: InProcess,
     frame: BevFrame,
     fresh: bool,
     tick: u64,
@@ -51,8 +47,8 @@ impl Controller for Traced {
         false
     }
     fn bev_frame(&mut self, frame: &BevFrame) {
-        self.on.process(frame, &mut self.sent);
-        self.off.process(frame, &mut self.raw);
+        self.on.bev_frame(frame);
+        self.off.bev_frame(frame);
         self.frame = *frame;
         let mut alone = *frame;
         alone.object_count = 0;
@@ -62,7 +58,7 @@ impl Controller for Traced {
                 let _ = alone.push_object(*o);
             }
         }
-        self.off.process(&alone, &mut self.alone);
+        self.alone.bev_frame(&alone);
         self.fresh = true;
     }
     fn act(
@@ -80,7 +76,7 @@ impl Controller for Traced {
                     .find(|m| m.cav_id == c.index as u32)
                     .copied()
             };
-            let (Some(sent), true) = (find(&self.sent), self.fresh) else {
+            let (Some(sent), true) = (find(self.on.answer()), self.fresh) else {
                 *o = [f64::NAN; 2];
                 continue;
             };
@@ -95,8 +91,8 @@ impl Controller for Traced {
             if !self.tick.is_multiple_of(self.every) {
                 continue;
             }
-            let raw = find(&self.raw).map_or([f32::NAN; 2], |m| [m.accel, m.steer_rate]);
-            let alone = find(&self.alone).map_or(f32::NAN, |m| m.accel);
+            let raw = find(self.off.answer()).map_or([f32::NAN; 2], |m| [m.accel, m.steer_rate]);
+            let alone = find(self.alone.answer()).map_or(f32::NAN, |m| m.accel);
             let replaced = sent.flags & flags::SAFETY_OVERRIDE != 0;
             println!(
                 "t={t:6.1} pos=({:6.1},{:6.1}) v={:4.1} s={:6.1} raw=({:5.2},{:5.2}) alone={alone:5.2} \
@@ -139,36 +135,18 @@ fn main() -> anyhow::Result<()> {
     let m = map::load(a.get(3).map_or("cross4", String::as_str))?;
     let cavs: usize = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(1);
     let every: u64 = a.get(5).and_then(|s| s.parse().ok()).unwrap_or(10).max(1);
-    let core = |enabled: bool| -> anyhow::Result<Core<RouteMap>> {
-        let policies = runtime::policy::load_dir(dir)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
-        Core::new(m.route_map()?, policies)
-            .map_err(|e| anyhow::anyhow!("{e}"))?
-            .with_safety(SafetyConfig {
-                enabled,
-                ..SafetyConfig::default()
-            })
-            .map_err(|e| anyhow::anyhow!("{e}"))
-    };
     let mut ctl = Traced {
-        on: core(true)?,
-        off: core(false)?,
-        sent: CommandFrame::EMPTY,
-        raw: CommandFrame::EMPTY,
-        alone: CommandFrame::EMPTY,
+        on: InProcess::load(&m, dir, true)?,
+        off: InProcess::load(&m, dir, false)?,
+        alone: InProcess::load(&m, dir, false)?,
         frame: BevFrame::EMPTY,
         fresh: false,
         tick: 0,
         every,
         named: false,
     };
-    let mut cfg = SimConfig::default();
-    if a.get(6).map(String::as_str) == Some("empty") {
-        cfg.traffic.major_rate_vph = 0.0;
-        cfg.traffic.minor_rate_vph = 0.0;
-        cfg.pedestrians.rate_per_crosswalk_ph = 0.0;
-        cfg.scenario.conflict_share = 0.0;
-    }
+    let empty = a.get(6).map(String::as_str) == Some("empty");
+    let cfg = SimConfig::default().with_traffic_scaled(if empty { 0.0 } else { 1.0 });
     let setup = Setup::new(m.clone(), cfg);
     let (r, _) = episode::run_inspect(&setup, &mut ctl, cavs, seed, false, |_| {});
     println!("outcome: {:?}", r.outcome);

@@ -289,6 +289,18 @@ impl SimConfig {
         Ok(cfg)
     }
 
+    /// The same configuration with the scene's moving road users scaled by `factor`: the
+    /// background traffic's arrival rates, the pedestrians' and the share of episodes with a
+    /// timed conflict (0: an empty junction, parked cars aside; 1: unchanged).
+    pub fn with_traffic_scaled(&self, factor: f64) -> SimConfig {
+        let mut c = self.clone();
+        c.traffic.major_rate_vph *= factor;
+        c.traffic.minor_rate_vph *= factor;
+        c.pedestrians.rate_per_crosswalk_ph *= factor;
+        c.scenario.conflict_share *= factor;
+        c
+    }
+
     /// Checks every range rule; the first broken one is the error.
     pub fn validate(&self) -> Result<(), ConfigError> {
         fn bad(field: &'static str, value: f64, rule: &'static str) -> ConfigError {

@@ -73,6 +73,12 @@ impl InProcess {
         InProcess::with_policies(map, policies, safety)
     }
 
+    /// The commands answering the newest frame given to [`Controller::bev_frame`] (flags
+    /// included, so a caller can see what the safety filter replaced).
+    pub fn answer(&self) -> &CommandFrame {
+        &self.answer
+    }
+
     fn with_policies(
         map: &Map,
         policies: [runtime::policy::Policy; 3],

@@ -106,12 +106,7 @@ impl Stage {
 
     /// The simulator configuration of this stage, from the configured one.
     pub fn sim(&self, base: &hil_sim::config::SimConfig) -> hil_sim::config::SimConfig {
-        let mut c = base.clone();
-        c.traffic.major_rate_vph *= self.traffic;
-        c.traffic.minor_rate_vph *= self.traffic;
-        c.pedestrians.rate_per_crosswalk_ph *= self.traffic;
-        c.scenario.conflict_share *= self.traffic;
-        c
+        base.with_traffic_scaled(self.traffic)
     }
 }
 
