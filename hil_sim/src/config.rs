@@ -430,6 +430,29 @@ mod tests {
     use super::*;
 
     #[test]
+    fn scaling_the_traffic_scales_the_moving_road_users_only() {
+        let base = SimConfig::default();
+        assert_eq!(base.with_traffic_scaled(1.0), base);
+        let empty = base.with_traffic_scaled(0.0);
+        empty.validate().unwrap();
+        assert_eq!(empty.traffic.major_rate_vph, 0.0);
+        assert_eq!(empty.traffic.minor_rate_vph, 0.0);
+        assert_eq!(empty.pedestrians.rate_per_crosswalk_ph, 0.0);
+        assert_eq!(empty.scenario.conflict_share, 0.0);
+        let half = base.with_traffic_scaled(0.5);
+        assert_eq!(
+            half.traffic.major_rate_vph,
+            base.traffic.major_rate_vph / 2.0
+        );
+        let mut rest = half.clone();
+        rest.traffic.major_rate_vph = base.traffic.major_rate_vph;
+        rest.traffic.minor_rate_vph = base.traffic.minor_rate_vph;
+        rest.pedestrians.rate_per_crosswalk_ph = base.pedestrians.rate_per_crosswalk_ph;
+        rest.scenario.conflict_share = base.scenario.conflict_share;
+        assert_eq!(rest, base, "nothing else changes");
+    }
+
+    #[test]
     fn defaults_are_valid_and_partial_files_keep_them() {
         SimConfig::default().validate().unwrap();
         let c = SimConfig::from_json(r#"{"traffic": {"non_yield_fraction": 0.2}}"#).unwrap();
