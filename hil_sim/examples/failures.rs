@@ -1,6 +1,6 @@
 //! Prints every failed episode of a controller with what happened: the collision's parties, their
 //! movements, speeds, whether the other party drove without yielding and how long the CAV's own
-//! sensors had seen it; or where a timed-out CAV stood.
+//! sensors had seen it, and the parties' last 3 s; or where a timed-out CAV stood.
 //!
 //! `cargo run --release -p hil_sim --example failures -- CONTROLLER EPISODES [MAP] [CAVS] [empty]`
 //! (`empty`: no background traffic or pedestrians, as the online curriculum's first stage).
@@ -107,6 +107,34 @@ fn main() {
                 c.non_yielding,
                 c.seen_for_s.map(|s| (s * 10.0).round() / 10.0)
             );
+            // The last 3 s of both parties: who braked, who drifted.
+            if let Some((col, rec)) = rec.as_ref().and_then(|r| Some((r.collision?, r))) {
+                for id in [col.a, col.b] {
+                    let Some(tr) = rec.tracks.iter().find(|t| t.id == id) else {
+                        continue;
+                    };
+                    print!("\n    #{id} {:?}:", tr.kind);
+                    let last = tr.points.len().saturating_sub(1);
+                    let step = (0.5 / rec.dt).round().max(1.0) as usize;
+                    for q in tr
+                        .points
+                        .iter()
+                        .enumerate()
+                        .filter(|(k, q)| (last - k) % step == 0 && q.t > col.t - 3.05)
+                        .map(|(_, q)| q)
+                    {
+                        print!(
+                            " [{:.1}: ({:.1}, {:.1}) h={:.0}° v={:.1} a={:.1}]",
+                            q.t - col.t,
+                            q.x,
+                            q.y,
+                            q.heading.to_degrees(),
+                            q.speed,
+                            q.accel
+                        );
+                    }
+                }
+            }
         } else if let Some(rec) = rec {
             for tr in rec.tracks.iter().filter(|t| t.kind == AgentKind::Cav) {
                 if let (Some(p0), Some(p)) = (tr.points.first(), tr.points.last()) {

@@ -1,10 +1,10 @@
-//! Traces one episode of the runtime in-process, tick by tick for CAV 0: its pose, speed and
+//! Traces one episode of the runtime in-process, tick by tick for one CAV (CAV 0 unless `cav=K`): its pose, speed and
 //! progress, the policy's command without the safety filter (`raw`), the policy's acceleration
 //! on the same frame with every road user but the CAVs removed (`alone`), the command sent
 //! (filter on) and whether the filter replaced it; for a replaced command, the road users within
 //! 30 m as the RSU perceived them.
 //!
-//! `cargo run --release -p hil_sim --example trace -- WEIGHTS_DIR SEED [MAP] [CAVS] [EVERY] [empty]`
+//! `cargo run --release -p hil_sim --example trace -- WEIGHTS_DIR SEED [MAP] [CAVS] [EVERY] [empty] [cav=K]`
 //!
 //! EVERY prints one tick in that many (default 10, one per second); `empty`: no background
 //! traffic or pedestrians (parked cars stay), as the online curriculum's first stage.
@@ -28,6 +28,8 @@ struct Traced {
     tick: u64,
     every: u64,
     named: bool,
+    /// The traced CAV's index.
+    cav: usize,
 }
 
 impl Controller for Traced {
@@ -81,12 +83,12 @@ impl Controller for Traced {
                 continue;
             };
             *o = [f64::from(sent.accel), f64::from(sent.steer_rate)];
-            if c.index != 0 {
+            if c.index != self.cav {
                 continue;
             }
             if !self.named {
                 self.named = true;
-                println!("CAV 0: movement {}", c.movement);
+                println!("CAV {}: movement {}", c.index, c.movement);
             }
             if !self.tick.is_multiple_of(self.every) {
                 continue;
@@ -125,14 +127,25 @@ impl Controller for Traced {
 }
 
 fn main() -> anyhow::Result<()> {
-    let a: Vec<String> = std::env::args().collect();
-    let usage = "usage: trace WEIGHTS_DIR SEED [MAP] [CAVS] [EVERY] [empty]";
+    let all: Vec<String> = std::env::args().collect();
+    let usage = "usage: trace WEIGHTS_DIR SEED [MAP] [CAVS] [EVERY] [empty] [cav=K]";
+    let empty = all.iter().any(|s| s == "empty");
+    let cav = match all.iter().find_map(|s| s.strip_prefix("cav=")) {
+        Some(k) => k
+            .parse()
+            .map_err(|_| anyhow::anyhow!("cav={k}: not an index; {usage}"))?,
+        None => 0,
+    };
+    let a: Vec<&String> = all
+        .iter()
+        .filter(|s| *s != "empty" && !s.starts_with("cav="))
+        .collect();
     let dir = std::path::Path::new(a.get(1).ok_or_else(|| anyhow::anyhow!(usage))?);
     let seed: u64 = a
         .get(2)
         .and_then(|s| s.parse().ok())
         .ok_or_else(|| anyhow::anyhow!(usage))?;
-    let m = map::load(a.get(3).map_or("cross4", String::as_str))?;
+    let m = map::load(a.get(3).map_or("cross4", |s| s.as_str()))?;
     let cavs: usize = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(1);
     let every: u64 = a.get(5).and_then(|s| s.parse().ok()).unwrap_or(10).max(1);
     let mut ctl = Traced {
@@ -144,8 +157,8 @@ fn main() -> anyhow::Result<()> {
         tick: 0,
         every,
         named: false,
+        cav,
     };
-    let empty = a.get(6).map(String::as_str) == Some("empty");
     let cfg = SimConfig::default().with_traffic_scaled(if empty { 0.0 } else { 1.0 });
     let setup = Setup::new(m.clone(), cfg);
     let (r, _) = episode::run_inspect(&setup, &mut ctl, cavs, seed, false, |_| {});

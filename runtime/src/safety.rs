@@ -19,7 +19,8 @@
 //! left alone and counted as unavoidable (braking would not help, and the policy may be steering
 //! or accelerating out of it). Fallback commands are checked too: the fallback's gentle braking
 //! may not be enough, and then the harder brake replaces it. Road users that cannot reach the CAV within the horizon at their
-//! speeds are skipped before any prediction. The filter allocates nothing.
+//! speeds are skipped before any prediction, and so are vehicles following the CAV in its lane
+//! ([`follows`]): the rear is theirs to watch. The filter allocates nothing.
 
 use crate::wire::{flags, BevFrame, BevObject, CommandFrame, ObjectClass};
 
@@ -174,6 +175,28 @@ fn overlap(a: &Body, b: &Body, margin: f32) -> bool {
         })
 }
 
+/// Whether vehicle `o` follows `ego` in its lane: its centre behind `ego`'s rear bumper, within
+/// the two half widths plus [`FOLLOWER_LATERAL_M`] of `ego`'s axis, heading within 45° of `ego`'s.
+/// The filter leaves such a vehicle to keep its own distance (the rear is the follower's to
+/// watch, as in RSS): counting it, a follower closing in made the braking plan conflict too, so
+/// the filter let a CAV drive on into a car standing ahead of it.
+fn follows(ego: &BevObject, o: &BevObject) -> bool {
+    if o.class == ObjectClass::Pedestrian as u8 {
+        return false;
+    }
+    let (c, s) = (ego.heading.cos(), ego.heading.sin());
+    let (dx, dy) = (o.x - ego.x, o.y - ego.y);
+    let along = dx * c + dy * s;
+    let across = dy * c - dx * s;
+    let aligned = (o.heading - ego.heading).cos() > core::f32::consts::FRAC_1_SQRT_2;
+    aligned
+        && along < -ego.length / 2.0
+        && across.abs() < (ego.width + o.width) / 2.0 + FOLLOWER_LATERAL_M
+}
+
+/// Lateral slack of [`follows`]'s same-lane test, m.
+pub const FOLLOWER_LATERAL_M: f32 = 0.5;
+
 /// The safety filter.
 #[derive(Clone, Debug)]
 pub struct SafetyFilter {
@@ -266,7 +289,7 @@ impl SafetyFilter {
                 + self.cfg.margin_m
                 + 2.0 * PEDESTRIAN_RADIUS_M;
             let (dx, dy) = (o.x - ego.x, o.y - ego.y);
-            if dx * dx + dy * dy <= reach * reach {
+            if dx * dx + dy * dy <= reach * reach && !follows(ego, o) {
                 let ped = o.class == ObjectClass::Pedestrian as u8;
                 let b = body(o.x, o.y, o.heading, o.length, o.width, ped);
                 self.near[n] = (b, [o.vx, o.vy]);
@@ -412,6 +435,31 @@ mod tests {
         let in_lane = car(2, 25.0, 0.0, 0.0, 0.0);
         let (f, mut out) = scene(1.0, &[in_lane]);
         assert_eq!(filter().apply(&f, &mut out).overrides, 1);
+    }
+
+    #[test]
+    fn a_follower_closing_in_does_not_stop_the_cav_braking_for_a_car_ahead() {
+        // Regression (3 CAVs in one lane): a car stands 16 m ahead of the CAV and another CAV
+        // follows it 6 m behind at 12 m/s. Braking conflicts with the follower held at constant
+        // speed, so the filter called the conflict unavoidable and let the CAV drive on.
+        let standing = car(2, 16.0, 0.0, 0.0, 0.0);
+        let follower = car(3, -6.0, 0.2, 0.0, 12.0);
+        let (f, mut out) = scene(0.0, &[standing, follower]);
+        let o = filter().apply(&f, &mut out);
+        assert_eq!((o.overrides, o.unavoidable), (1, 0));
+        assert_eq!(out.commands[0].accel, -6.0);
+        // A follower alone changes nothing: keeping its distance is its own task.
+        let (f, mut out) = scene(0.0, &[follower]);
+        let before = out;
+        assert_eq!(filter().apply(&f, &mut out), SafetyOutcome::default());
+        assert_eq!(out, before);
+        // A car coming from behind in the next lane over, or across, still counts.
+        let beside = car(3, -6.0, 3.0, -0.5, 12.0);
+        assert!(!follows(&f.objects()[0], &beside));
+        let mut ped = car(4, -3.0, 0.0, 0.0, 1.5);
+        ped.class = ObjectClass::Pedestrian as u8;
+        assert!(!follows(&f.objects()[0], &ped));
+        assert!(follows(&f.objects()[0], &follower));
     }
 
     #[test]
