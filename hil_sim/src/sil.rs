@@ -18,6 +18,8 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use runtime::controller::Controller as Core;
@@ -52,6 +54,38 @@ pub struct InProcess {
     core: Core<RouteMap>,
     answer: CommandFrame,
     fresh: bool,
+    stats: Option<Arc<FilterStats>>,
+}
+
+/// What the safety filter did over a run, summed over every [`InProcess`] sharing it (threads
+/// included): CAV commands the core answered, replaced by braking, whose steering the lane guard
+/// replaced, and left alone with a conflict braking could not avoid.
+#[derive(Debug, Default)]
+pub struct FilterStats {
+    /// CAV commands answered.
+    pub commands: AtomicU64,
+    /// Commands replaced by braking.
+    pub brake_overrides: AtomicU64,
+    /// Commands whose steering rate the lane guard replaced.
+    pub lane_corrections: AtomicU64,
+    /// Commands with a conflict braking could not avoid.
+    pub unavoidable: AtomicU64,
+}
+
+impl FilterStats {
+    /// The counts as JSON, with the shares of commands.
+    pub fn to_json(&self) -> serde_json::Value {
+        let n = self.commands.load(Ordering::Relaxed);
+        let share = |c: &AtomicU64| c.load(Ordering::Relaxed) as f64 / n.max(1) as f64;
+        serde_json::json!({
+            "commands": n,
+            "brake_overrides": self.brake_overrides.load(Ordering::Relaxed),
+            "lane_corrections": self.lane_corrections.load(Ordering::Relaxed),
+            "unavoidable": self.unavoidable.load(Ordering::Relaxed),
+            "brake_override_share": share(&self.brake_overrides),
+            "lane_correction_share": share(&self.lane_corrections),
+        })
+    }
 }
 
 impl InProcess {
@@ -71,6 +105,12 @@ impl InProcess {
     ) -> anyhow::Result<InProcess> {
         let policies = runtime::policy::from_files(files).map_err(|e| anyhow::anyhow!("{e}"))?;
         InProcess::with_policies(map, policies, safety)
+    }
+
+    /// The same core, adding what its safety filter does to `stats`.
+    pub fn with_stats(mut self, stats: Arc<FilterStats>) -> InProcess {
+        self.stats = Some(stats);
+        self
     }
 
     /// The commands answering the newest frame given to [`Controller::bev_frame`] (flags
@@ -95,6 +135,7 @@ impl InProcess {
             core,
             answer: CommandFrame::EMPTY,
             fresh: false,
+            stats: None,
         })
     }
 }
@@ -116,7 +157,17 @@ impl Controller for InProcess {
         false
     }
     fn bev_frame(&mut self, frame: &BevFrame) {
-        self.core.process(frame, &mut self.answer);
+        let summary = self.core.process(frame, &mut self.answer);
+        if let Some(s) = &self.stats {
+            let add = |c: &AtomicU64, n: u8| {
+                c.fetch_add(u64::from(n), Ordering::Relaxed);
+            };
+            s.commands
+                .fetch_add(u64::from(self.answer.cav_count), Ordering::Relaxed);
+            add(&s.brake_overrides, summary.safety.overrides);
+            add(&s.lane_corrections, summary.safety.lane_corrections);
+            add(&s.unavoidable, summary.safety.unavoidable);
+        }
         self.fresh = true;
     }
     fn act(

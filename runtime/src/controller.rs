@@ -157,7 +157,7 @@ impl<G: JunctionGeometry> Controller<G> {
                 }
             }
         }
-        summary.safety = self.safety.apply(frame, out);
+        summary.safety = self.safety.apply(frame, &self.map, out);
         summary
     }
 }

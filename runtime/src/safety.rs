@@ -1,11 +1,23 @@
-//! The safety filter after the policy: it replaces a CAV's command by braking when the command
-//! leads into a predicted conflict that braking can still avoid.
+//! The safety filter after the policy. Two checks, in this order, on every CAV's command:
+//!
+//! 1. **Lane guard**: if the command would take the CAV more than
+//!    [`SafetyConfig::lane_limit_m`] from its route's centre line within
+//!    [`SafetyConfig::lane_horizon_s`], and tracking the line would stray less, the steering rate
+//!    becomes the tracking one (pure pursuit, [`lookahead_m`] ahead, wheels at the pursuit angle
+//!    within [`LANE_STEER_TIME_S`], within ±[`SafetyConfig::max_steer_rate`]); the acceleration
+//!    is kept. Why: the learned policies steer by time more than by place. After a stop near
+//!    the junction they set off at 1–3 m/s turning as they would at speed, cut the corner and
+//!    leave the road (the plant's 3 m). That was 80 of 235 failures at 3 CAVs (shipped weights,
+//!    seeds 20001–21000), and most failures on unseen maps.
+//! 2. **Conflict check**: the command (with the guard's steering if it acted) is replaced by
+//!    braking when it leads into a predicted conflict that braking can still avoid.
 //!
 //! Prediction, over [`SafetyConfig::horizon_s`] in steps of [`SafetyConfig::step_s`]:
 //! - every other BEV road user moves at its perceived velocity (constant velocity);
 //! - the CAV follows a kinematic bicycle from its BEV pose and speed and its reported steering
 //!   angle, under the command held (speed never below zero, steering angle within
-//!   ±[`SafetyConfig::max_steer`]);
+//!   ±[`SafetyConfig::max_steer`]); under the lane guard, its steering rate is re-taken at every
+//!   step, as the guard re-takes it every tick;
 //! - a vehicle is its oriented box (the plant's collision shape), a pedestrian a disc of
 //!   [`PEDESTRIAN_RADIUS_M`]; a conflict is the CAV's box coming closer than
 //!   [`SafetyConfig::margin_m`] to another body (separating axes for two boxes, distance to the
@@ -14,15 +26,17 @@
 //!   filter braked the CAV to a stop beside it and held it there until the episode timed out.
 //!
 //! If the command's prediction has a conflict and the braking plan (deceleration
-//! [`SafetyConfig::brake_mps2`], steering held) has none, the command becomes that braking plan
-//! and is flagged [`flags::SAFETY_OVERRIDE`]. If braking cannot avoid it either, the command is
-//! left alone and counted as unavoidable (braking would not help, and the policy may be steering
-//! or accelerating out of it). Fallback commands are checked too: the fallback's gentle braking
-//! may not be enough, and then the harder brake replaces it. Road users that cannot reach the CAV within the horizon at their
-//! speeds are skipped before any prediction, and so are vehicles following the CAV in its lane
-//! ([`follows`]): the rear is theirs to watch. The filter allocates nothing.
+//! [`SafetyConfig::brake_mps2`], steering held) has none, the command becomes that braking plan.
+//! If braking cannot avoid it either, the command is left alone and counted as unavoidable
+//! (braking would not help, and the policy may be steering or accelerating out of it). Fallback
+//! commands are checked too: the fallback's gentle braking may not be enough, and then the harder
+//! brake replaces it. Road users that cannot reach the CAV within the horizon at their speeds are
+//! skipped before any prediction, and so are vehicles following the CAV in its lane
+//! ([`follows`]): the rear is theirs to watch. Every command either check changed is flagged
+//! [`flags::SAFETY_OVERRIDE`]. The filter allocates nothing.
 
-use crate::wire::{flags, BevFrame, BevObject, CommandFrame, ObjectClass};
+use crate::geometry::{wrap_angle, JunctionGeometry, RoutePath};
+use crate::wire::{flags, BevFrame, BevObject, CavCommand, CommandFrame, ObjectClass};
 
 /// Radius of a pedestrian's disc, m.
 pub const PEDESTRIAN_RADIUS_M: f32 = 0.5;
@@ -44,6 +58,14 @@ pub struct SafetyConfig {
     pub wheelbase_m: f32,
     /// The CAVs' largest steering angle, rad.
     pub max_steer: f32,
+    /// The CAVs' largest steering rate, rad/s (the lane guard's correction stays within it).
+    pub max_steer_rate: f32,
+    /// Lane guard: the largest offset from the route's centre line, m, that a command may lead
+    /// to within [`SafetyConfig::lane_horizon_s`]; beyond it the steering rate is replaced by one
+    /// that tracks the centre line (pure pursuit). Infinite switches the guard off.
+    pub lane_limit_m: f32,
+    /// The lane guard's prediction horizon, s.
+    pub lane_horizon_s: f32,
 }
 
 impl Default for SafetyConfig {
@@ -56,6 +78,9 @@ impl Default for SafetyConfig {
             margin_m: 0.3,
             wheelbase_m: 2.8,
             max_steer: 0.6,
+            max_steer_rate: 0.6,
+            lane_limit_m: 0.5,
+            lane_horizon_s: 2.0,
         }
     }
 }
@@ -67,6 +92,8 @@ pub struct SafetyOutcome {
     pub overrides: u8,
     /// Commands with a conflict braking could not avoid.
     pub unavoidable: u8,
+    /// Commands whose steering rate the lane guard replaced.
+    pub lane_corrections: u8,
 }
 
 /// Why a filter setting was refused.
@@ -202,6 +229,7 @@ pub const FOLLOWER_LATERAL_M: f32 = 0.5;
 pub struct SafetyFilter {
     cfg: SafetyConfig,
     steps: usize,
+    lane_steps: usize,
     near: [(Body, [f32; 2]); crate::wire::MAX_OBJECTS],
 }
 
@@ -220,8 +248,14 @@ impl SafetyFilter {
         check(cfg.brake_mps2, "brake_mps2")?;
         check(cfg.wheelbase_m, "wheelbase_m")?;
         check(cfg.max_steer, "max_steer")?;
+        check(cfg.max_steer_rate, "max_steer_rate")?;
+        check(cfg.lane_horizon_s, "lane_horizon_s")?;
         if !(cfg.margin_m.is_finite() && cfg.margin_m >= 0.0) {
             return Err(SafetyError::BadSetting("margin_m"));
+        }
+        // Infinite is allowed: the lane guard is off.
+        if cfg.lane_limit_m.is_nan() || cfg.lane_limit_m <= 0.0 {
+            return Err(SafetyError::BadSetting("lane_limit_m"));
         }
         let steps = (cfg.horizon_s / cfg.step_s).ceil() as usize;
         if steps > MAX_STEPS {
@@ -229,9 +263,16 @@ impl SafetyFilter {
                 "horizon_s / step_s (at most 64 steps)",
             ));
         }
+        let lane_steps = (cfg.lane_horizon_s / cfg.step_s).ceil() as usize;
+        if lane_steps > MAX_STEPS {
+            return Err(SafetyError::BadSetting(
+                "lane_horizon_s / step_s (at most 64 steps)",
+            ));
+        }
         Ok(SafetyFilter {
             cfg,
             steps,
+            lane_steps,
             near: [(Body::EMPTY, [0.0; 2]); crate::wire::MAX_OBJECTS],
         })
     }
@@ -241,9 +282,15 @@ impl SafetyFilter {
         &self.cfg
     }
 
-    /// Checks every command of `out` (answering `frame`, which has passed validation) and
-    /// replaces the unsafe ones. Does nothing when the filter is off.
-    pub fn apply(&mut self, frame: &BevFrame, out: &mut CommandFrame) -> SafetyOutcome {
+    /// Checks every command of `out` (answering `frame`, which has passed validation, on the
+    /// junction `map`) and replaces the unsafe ones: first the lane guard, then the conflict
+    /// check on what the guard left. Does nothing when the filter is off.
+    pub fn apply(
+        &mut self,
+        frame: &BevFrame,
+        map: &impl JunctionGeometry,
+        out: &mut CommandFrame,
+    ) -> SafetyOutcome {
         let mut outcome = SafetyOutcome::default();
         if !self.cfg.enabled {
             return outcome;
@@ -254,16 +301,25 @@ impl SafetyFilter {
             let Some(ego) = objects.iter().find(|o| o.id == report.object_id) else {
                 continue;
             };
+            let mut steering = Steering::Held(cmd.steer_rate);
+            if let Some(route) = map.route(report.route_entry, report.route_exit) {
+                if self.keep_lane(ego, report.steering, route, cmd) {
+                    steering = Steering::Track(route);
+                    let pose = (ego.x, ego.y, ego.heading, ego.speed());
+                    cmd.steer_rate = self.tracking_rate(pose, report.steering, route);
+                    cmd.flags |= flags::SAFETY_OVERRIDE;
+                    outcome.lane_corrections += 1;
+                }
+            }
             let near = self.near_objects(ego, cmd.accel, objects);
-            let plan = (cmd.accel, cmd.steer_rate);
-            if !self.conflict(ego, report.steering, plan, near) {
+            if !self.conflict(ego, report.steering, cmd.accel, steering, near) {
                 continue;
             }
-            let brake = (-self.cfg.brake_mps2, 0.0);
-            if self.conflict(ego, report.steering, brake, near) {
+            let brake = -self.cfg.brake_mps2;
+            if self.conflict(ego, report.steering, brake, Steering::Held(0.0), near) {
                 outcome.unavoidable += 1;
             } else {
-                cmd.accel = brake.0;
+                cmd.accel = brake;
                 cmd.steer_rate = 0.0;
                 cmd.flags |= flags::SAFETY_OVERRIDE;
                 outcome.overrides += 1;
@@ -299,45 +355,126 @@ impl SafetyFilter {
         n
     }
 
-    /// Whether `ego` under `(accel, steer_rate)` held meets any of the `near` kept objects.
+    /// Whether `ego` under `accel` and `steering` meets any of the `near` kept objects.
     fn conflict(
         &self,
         ego: &BevObject,
-        steering: f32,
-        (accel, steer_rate): (f32, f32),
+        wheel: f32,
+        accel: f32,
+        steering: Steering<'_>,
         near: usize,
     ) -> bool {
         if near == 0 {
             return false;
         }
-        let dt = self.cfg.step_s;
-        let (mut x, mut y, mut heading) = (ego.x, ego.y, ego.heading);
-        let mut v = ego.speed();
-        let mut steer = steering.clamp(-self.cfg.max_steer, self.cfg.max_steer);
-        for k in 1..=self.steps {
-            let t = k as f32 * dt;
-            steer = (steer + steer_rate * dt).clamp(-self.cfg.max_steer, self.cfg.max_steer);
-            let v_next = (v + accel * dt).max(0.0);
-            let v_mean = 0.5 * (v + v_next);
-            heading += v_mean * steer.tan() / self.cfg.wheelbase_m * dt;
-            x += v_mean * heading.cos() * dt;
-            y += v_mean * heading.sin() * dt;
-            v = v_next;
-            let me = body(x, y, heading, ego.length, ego.width, false);
-            for (b, vel) in &self.near[..near] {
-                let other = b.shifted([vel[0] * t, vel[1] * t]);
-                if overlap(&me, &other, self.cfg.margin_m) {
-                    return true;
-                }
-            }
-        }
-        false
+        self.rollout(ego, wheel, accel, steering, self.steps)
+            .any(|(t, me)| {
+                self.near[..near].iter().any(|(b, vel)| {
+                    overlap(&me, &b.shifted([vel[0] * t, vel[1] * t]), self.cfg.margin_m)
+                })
+            })
     }
+
+    /// The lane guard: whether `ego` under `cmd` would stray more than
+    /// [`SafetyConfig::lane_limit_m`] from `route`'s centre line within
+    /// [`SafetyConfig::lane_horizon_s`], and tracking the line strays less.
+    fn keep_lane(&self, ego: &BevObject, wheel: f32, route: &RoutePath, cmd: &CavCommand) -> bool {
+        if !self.cfg.lane_limit_m.is_finite() {
+            return false;
+        }
+        let stray = |steering| {
+            self.rollout(ego, wheel, cmd.accel, steering, self.lane_steps)
+                .map(|(_, me)| route.project(me.c).lateral.abs())
+                .fold(0.0f32, f32::max)
+        };
+        let planned = stray(Steering::Held(cmd.steer_rate));
+        planned > self.cfg.lane_limit_m && stray(Steering::Track(route)) < planned
+    }
+
+    /// The steering rate that turns the wheels from `wheel`, within [`LANE_STEER_TIME_S`], to the
+    /// pure-pursuit angle towards `route`'s centre line [`lookahead_m`] ahead of a CAV at pose
+    /// `(x, y, heading, speed)`; within the steering limits.
+    fn tracking_rate(
+        &self,
+        (x, y, heading, v): (f32, f32, f32, f32),
+        wheel: f32,
+        route: &RoutePath,
+    ) -> f32 {
+        let ld = lookahead_m(v);
+        let s = route.project([x, y]).s;
+        let (target, _) = route.point_at(s + ld);
+        let (dx, dy) = (target[0] - x, target[1] - y);
+        let alpha = wrap_angle(dy.atan2(dx) - heading);
+        let d = dx.hypot(dy).max(1.0);
+        let max = self.cfg.max_steer;
+        let want = (2.0 * self.cfg.wheelbase_m * alpha.sin() / d)
+            .atan()
+            .clamp(-max, max);
+        let rate = self.cfg.max_steer_rate;
+        ((want - wheel) / LANE_STEER_TIME_S).clamp(-rate, rate)
+    }
+
+    /// The CAV's bodies at `step_s`, `2 step_s`, … `steps step_s` under `accel` and `steering`:
+    /// a kinematic bicycle on the rear axle from its BEV pose and speed and its reported steering
+    /// angle `wheel`; speed never below zero, steering angle within ±[`SafetyConfig::max_steer`].
+    fn rollout<'a>(
+        &'a self,
+        ego: &'a BevObject,
+        wheel: f32,
+        accel: f32,
+        steering: Steering<'a>,
+        steps: usize,
+    ) -> impl Iterator<Item = (f32, Body)> + 'a {
+        let (dt, max, wheelbase) = (self.cfg.step_s, self.cfg.max_steer, self.cfg.wheelbase_m);
+        let mut state = (
+            ego.x,
+            ego.y,
+            ego.heading,
+            ego.speed(),
+            wheel.clamp(-max, max),
+        );
+        (1..=steps).map(move |k| {
+            let (x, y, heading, v, steer) = &mut state;
+            let rate = match steering {
+                Steering::Held(rate) => rate,
+                Steering::Track(route) => self.tracking_rate((*x, *y, *heading, *v), *steer, route),
+            };
+            *steer = (*steer + rate * dt).clamp(-max, max);
+            let v_next = (*v + accel * dt).max(0.0);
+            let v_mean = 0.5 * (*v + v_next);
+            *heading += v_mean * steer.tan() / wheelbase * dt;
+            *x += v_mean * heading.cos() * dt;
+            *y += v_mean * heading.sin() * dt;
+            *v = v_next;
+            let me = body(*x, *y, *heading, ego.length, ego.width, false);
+            (k as f32 * dt, me)
+        })
+    }
+}
+
+/// How a predicted CAV steers.
+#[derive(Clone, Copy)]
+enum Steering<'r> {
+    /// At a steering rate held over the horizon (a command as sent).
+    Held(f32),
+    /// Tracking the route's centre line, the rate re-taken every step (the lane guard, which
+    /// re-takes it every tick).
+    Track(&'r RoutePath),
+}
+
+/// How soon the lane guard wants the wheels at the tracking angle, s.
+pub const LANE_STEER_TIME_S: f32 = 0.3;
+
+/// The lane guard's pure-pursuit look-ahead at speed `v`, m: 4 m plus 0.6 s of travel, at most
+/// 12 m.
+pub fn lookahead_m(v: f32) -> f32 {
+    (4.0 + 0.6 * v).min(12.0)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::RouteMap;
     use crate::wire::{CavCommand, CavReport};
 
     fn car(id: u32, x: f32, y: f32, heading: f32, speed: f32) -> BevObject {
@@ -389,18 +526,90 @@ mod tests {
         SafetyFilter::new(SafetyConfig::default()).unwrap()
     }
 
+    /// A junction with one route, entry 0 to exit 1: straight along the x axis.
+    fn map() -> RouteMap {
+        let mut m =
+            RouteMap::new(&[[-5.0, -5.0], [5.0, -5.0], [5.0, 5.0], [-5.0, 5.0]], 2).unwrap();
+        let path = RoutePath::new(&[[-100.0, 0.0], [0.0, 0.0], [100.0, 0.0]], 95.0, 105.0).unwrap();
+        m.add_route(0, 1, path).unwrap();
+        m
+    }
+
+    /// [`scene_with`], the CAV on route 0 → 1 and steering `steering`, commanded `steer_rate`.
+    fn on_route(ego: BevObject, steering: f32, steer_rate: f32) -> (BevFrame, CommandFrame) {
+        let (mut f, mut out) = scene_with(ego, 0.0, &[]);
+        f.cavs[0].route_exit = 1;
+        f.cavs[0].steering = steering;
+        out.commands[0].steer_rate = steer_rate;
+        (f, out)
+    }
+
+    #[test]
+    fn the_lane_guard_steers_a_cav_drifting_off_its_route_back() {
+        // 0.5 m left of the line, 0.3 rad off its heading at 10 m/s: in 1 s it would be ~3.4 m
+        // out (the plant calls 3 m off the road); the guard's limit is 0.5 m within 2 s.
+        let (f, mut out) = on_route(car(1, 0.0, 0.5, 0.3, 10.0), 0.0, 0.0);
+        let o = filter().apply(&f, &map(), &mut out);
+        assert_eq!((o.lane_corrections, o.overrides), (1, 0));
+        let c = out.commands[0];
+        assert!(c.steer_rate < 0.0, "steers right, back to the line: {c:?}");
+        assert!(c.steer_rate >= -SafetyConfig::default().max_steer_rate);
+        assert_eq!(c.accel, 0.0, "the guard leaves the acceleration alone");
+        assert_ne!(c.flags & flags::SAFETY_OVERRIDE, 0);
+        // Tracking the line from there strays less than holding the wheel straight.
+        let filter = filter();
+        let route = map().route(0, 1).unwrap().clone();
+        let stray = |steering| {
+            filter
+                .rollout(&f.objects()[0], 0.0, 0.0, steering, filter.lane_steps)
+                .map(|(_, b)| route.project(b.c).lateral.abs())
+                .fold(0.0f32, f32::max)
+        };
+        assert!(stray(Steering::Track(&route)) < stray(Steering::Held(0.0)));
+    }
+
+    #[test]
+    fn the_lane_guard_leaves_a_cav_on_its_line_and_an_unknown_route_alone() {
+        // Near the line, heading along it: nothing to do.
+        let (f, mut out) = on_route(car(1, 0.0, 0.3, 0.0, 10.0), 0.0, 0.0);
+        let before = out;
+        assert_eq!(
+            filter().apply(&f, &map(), &mut out),
+            SafetyOutcome::default()
+        );
+        assert_eq!(out, before);
+        // Drifting, but the guard is off, or the map has no such route.
+        let (f, mut out) = on_route(car(1, 0.0, 0.5, 0.3, 10.0), 0.0, 0.0);
+        let before = out;
+        let mut off = SafetyFilter::new(SafetyConfig {
+            lane_limit_m: f32::INFINITY,
+            ..SafetyConfig::default()
+        })
+        .unwrap();
+        assert_eq!(off.apply(&f, &map(), &mut out), SafetyOutcome::default());
+        assert_eq!(out, before);
+        let (mut f, mut out) = on_route(car(1, 0.0, 0.5, 0.3, 10.0), 0.0, 0.0);
+        f.cavs[0].route_exit = 3;
+        assert_eq!(
+            filter().apply(&f, &map(), &mut out),
+            SafetyOutcome::default()
+        );
+        assert_eq!(out, before);
+    }
+
     #[test]
     fn a_crossing_car_that_braking_avoids_gets_an_override() {
         // A car coming from the south, 25 m ahead of the CAV's nose on its path, arriving in
         // ~1.5 s: at 10 m/s the CAV would be there too; braking at 6 m/s² stops it in 8.3 m.
         let crossing = car(2, 22.0, -15.0, core::f32::consts::FRAC_PI_2, 10.0);
         let (f, mut out) = scene(1.0, &[crossing]);
-        let o = filter().apply(&f, &mut out);
+        let o = filter().apply(&f, &map(), &mut out);
         assert_eq!(
             o,
             SafetyOutcome {
                 overrides: 1,
-                unavoidable: 0
+                unavoidable: 0,
+                lane_corrections: 0
             }
         );
         let c = out.commands[0];
@@ -415,7 +624,10 @@ mod tests {
         let far = car(4, 200.0, -200.0, 1.0, 10.0);
         let (f, mut out) = scene(2.0, &[ahead_faster, oncoming_other_lane, far]);
         let before = out;
-        assert_eq!(filter().apply(&f, &mut out), SafetyOutcome::default());
+        assert_eq!(
+            filter().apply(&f, &map(), &mut out),
+            SafetyOutcome::default()
+        );
         assert_eq!(out, before);
     }
 
@@ -427,14 +639,20 @@ mod tests {
         let parked = car(2, 12.0, -2.9, 0.0, 0.0);
         let (f, mut out) = scene(1.0, &[parked]);
         let before = out;
-        assert_eq!(filter().apply(&f, &mut out), SafetyOutcome::default());
+        assert_eq!(
+            filter().apply(&f, &map(), &mut out),
+            SafetyOutcome::default()
+        );
         assert_eq!(out, before);
         let (f, mut out) = scene_with(car(1, 12.0, 0.0, 0.0, 0.0), 1.0, &[parked]);
-        assert_eq!(filter().apply(&f, &mut out), SafetyOutcome::default());
+        assert_eq!(
+            filter().apply(&f, &map(), &mut out),
+            SafetyOutcome::default()
+        );
         // The same car standing in the lane 15 m ahead is a conflict braking avoids.
         let in_lane = car(2, 25.0, 0.0, 0.0, 0.0);
         let (f, mut out) = scene(1.0, &[in_lane]);
-        assert_eq!(filter().apply(&f, &mut out).overrides, 1);
+        assert_eq!(filter().apply(&f, &map(), &mut out).overrides, 1);
     }
 
     #[test]
@@ -445,13 +663,16 @@ mod tests {
         let standing = car(2, 16.0, 0.0, 0.0, 0.0);
         let follower = car(3, -6.0, 0.2, 0.0, 12.0);
         let (f, mut out) = scene(0.0, &[standing, follower]);
-        let o = filter().apply(&f, &mut out);
+        let o = filter().apply(&f, &map(), &mut out);
         assert_eq!((o.overrides, o.unavoidable), (1, 0));
         assert_eq!(out.commands[0].accel, -6.0);
         // A follower alone changes nothing: keeping its distance is its own task.
         let (f, mut out) = scene(0.0, &[follower]);
         let before = out;
-        assert_eq!(filter().apply(&f, &mut out), SafetyOutcome::default());
+        assert_eq!(
+            filter().apply(&f, &map(), &mut out),
+            SafetyOutcome::default()
+        );
         assert_eq!(out, before);
         // A car coming from behind in the next lane over, or across, still counts.
         let beside = car(3, -6.0, 3.0, -0.5, 12.0);
@@ -489,12 +710,13 @@ mod tests {
         let standing = car(2, 7.0, 0.0, 0.0, 0.0);
         let (f, mut out) = scene(0.0, &[standing]);
         let before = out;
-        let o = filter().apply(&f, &mut out);
+        let o = filter().apply(&f, &map(), &mut out);
         assert_eq!(
             o,
             SafetyOutcome {
                 overrides: 0,
-                unavoidable: 1
+                unavoidable: 1,
+                lane_corrections: 0
             }
         );
         assert_eq!(out, before);
@@ -506,7 +728,7 @@ mod tests {
         ped.class = ObjectClass::Pedestrian as u8;
         (ped.length, ped.width) = (0.5, 0.5);
         let (f, mut out) = scene(0.0, &[ped]);
-        assert_eq!(filter().apply(&f, &mut out).overrides, 1);
+        assert_eq!(filter().apply(&f, &map(), &mut out).overrides, 1);
     }
 
     #[test]
@@ -519,7 +741,7 @@ mod tests {
             ..SafetyConfig::default()
         })
         .unwrap();
-        assert_eq!(s.apply(&f, &mut out), SafetyOutcome::default());
+        assert_eq!(s.apply(&f, &map(), &mut out), SafetyOutcome::default());
         assert_eq!(out, before);
     }
 
@@ -539,6 +761,27 @@ mod tests {
                     ..SafetyConfig::default()
                 },
                 "brake_mps2",
+            ),
+            (
+                SafetyConfig {
+                    lane_limit_m: f32::NAN,
+                    ..SafetyConfig::default()
+                },
+                "lane_limit_m",
+            ),
+            (
+                SafetyConfig {
+                    lane_limit_m: 0.0,
+                    ..SafetyConfig::default()
+                },
+                "lane_limit_m",
+            ),
+            (
+                SafetyConfig {
+                    lane_horizon_s: 10.0,
+                    ..SafetyConfig::default()
+                },
+                "lane_horizon_s / step_s (at most 64 steps)",
             ),
             (
                 SafetyConfig {

@@ -350,6 +350,8 @@ pub struct TickRecord {
     pub overrides: u8,
     /// Unavoidable conflicts.
     pub unavoidable: u8,
+    /// Lane-guard corrections.
+    pub lane_corrections: u8,
     /// Finished after its deadline.
     pub late: bool,
     /// Slowed on purpose.
@@ -432,6 +434,7 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
             rec.policy_error = s.policy_error.is_some();
             rec.overrides = s.safety.overrides;
             rec.unavoidable = s.safety.unavoidable;
+            rec.lane_corrections = s.safety.lane_corrections;
         }
         let t1 = self.clock.now_ns();
         rec.late = t1 > job.deadline_ns;
@@ -568,6 +571,7 @@ fn fold_tick(t: &mut Telemetry, r: &TickRecord) {
     c.policy_errors += u64::from(r.policy_error);
     c.safety_overrides += u64::from(r.overrides);
     c.safety_unavoidable += u64::from(r.unavoidable);
+    c.safety_lane_corrections += u64::from(r.lane_corrections);
     c.injected_delays += u64::from(r.injected);
     c.rt_allocations = r.allocs.allocs;
     c.rt_frees = r.allocs.frees;

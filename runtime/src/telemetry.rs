@@ -218,6 +218,8 @@ counters! {
     safety_overrides,
     /// CAV commands with a predicted conflict that braking could no longer avoid (left alone).
     safety_unavoidable,
+    /// CAV commands whose steering rate the safety filter's lane guard replaced.
+    safety_lane_corrections,
     /// RT answers that came after their frame had been answered with the fallback; dropped.
     late_answers_dropped,
     /// Ticks slowed on purpose by `--inject-delay-ms`.
@@ -339,6 +341,7 @@ impl Telemetry {
             policy_errors: 0,
             safety_overrides: 0,
             safety_unavoidable: 0,
+            safety_lane_corrections: 0,
             late_answers_dropped: 0,
             injected_delays: 0,
             rt_allocations: 0,

@@ -31,8 +31,9 @@ use hil_sim::config::{ConfigError, SimConfig};
 use hil_sim::controllers::Controller;
 use hil_sim::episode::{self, Setup};
 use hil_sim::map::MapError;
-use hil_sim::sil::InProcess;
+use hil_sim::sil::{FilterStats, InProcess};
 use runtime::policy::LoadError;
+use std::sync::Arc;
 
 /// What to evaluate, and how.
 #[derive(Clone, Debug)]
@@ -155,12 +156,11 @@ pub fn evaluate(opts: &EvalOptions) -> Result<serde_json::Value, EvalError> {
         None => SimConfig::default(),
     };
     let setup = Setup::new(map, cfg);
+    let stats = Arc::new(FilterStats::default());
     let make = || -> anyhow::Result<Box<dyn Controller + Send>> {
-        Ok(Box::new(InProcess::load(
-            &setup.map,
-            &opts.weights,
-            opts.safety,
-        )?))
+        Ok(Box::new(
+            InProcess::load(&setup.map, &opts.weights, opts.safety)?.with_stats(stats.clone()),
+        ))
     };
     let runtime_error = |error| EvalError::Runtime {
         map: setup.map.name.clone(),
@@ -189,6 +189,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<serde_json::Value, EvalError> {
         o.insert("command".into(), "eval".into());
         o.insert("weights".into(), opts.weights.display().to_string().into());
         o.insert("safety".into(), opts.safety.into());
+        o.insert("safety_filter".into(), stats.to_json());
     }
     Ok(summary)
 }

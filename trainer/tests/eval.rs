@@ -54,50 +54,65 @@ fn untimed(mut v: serde_json::Value) -> String {
 
 #[test]
 fn one_two_and_three_threads_give_the_same_summary_timing_aside() {
-    // On these seeds, with a 9 s time limit, every outcome occurs (seed 3 a collision, 14 a
-    // success, timeouts and departures from the road among the others), and travel times and
-    // TTCs are finite.
+    // On these seeds, with a 9 s time limit, every outcome occurs: with the safety filter off,
+    // collisions (seed 3) and departures from the road; with it on (its lane guard keeps these
+    // CAVs on the road, its braking keeps them apart), timeouts; successes in both. Travel times
+    // and TTCs are finite.
     let w = constant_weights("eval-threads", 1.0);
     let cfg = w.join("short.json");
     std::fs::write(&cfg, r#"{"scenario": {"timeout_s": 9.0}}"#).unwrap();
-    let run = |threads| {
+    let run = |threads, safety| {
         evaluate(&EvalOptions {
             threads,
             seed: 3,
             episodes: 13,
             config: Some(cfg.clone()),
+            safety,
             ..opts(&w)
         })
         .unwrap()
     };
-    let one = run(1);
-    for key in [
-        "failure_rate",
-        "failure_rate_ci95",
-        "collisions",
-        "timeouts",
-        "off_road",
-        "mean_travel_time_s",
-        "mean_travel_time_ci95_half_s",
-        "min_ttc_p5",
-        "failure_kinds",
-        "median_min_ttc_s",
-        "vehicle_steps",
+    for (safety, kinds) in [
+        (false, &["collision", "off_road"][..]),
+        (true, &["timeout"]),
     ] {
-        assert!(one.get(key).is_some(), "missing {key}: {one}");
+        let one = run(1, safety);
+        for key in [
+            "failure_rate",
+            "failure_rate_ci95",
+            "collisions",
+            "timeouts",
+            "mean_travel_time_s",
+            "mean_travel_time_ci95_half_s",
+            "min_ttc_p5",
+            "failure_kinds",
+            "median_min_ttc_s",
+            "vehicle_steps",
+        ] {
+            assert!(one.get(key).is_some(), "missing {key}: {one}");
+        }
+        assert_eq!(one["episodes"], 13);
+        assert_eq!(one["command"], "eval");
+        assert!(one["failures"].as_u64() < Some(13), "some succeed: {one}");
+        for key in ["mean_travel_time_s", "min_ttc_p5", "median_min_ttc_s"] {
+            assert!(one[key].is_f64(), "{key}: {one}");
+        }
+        for key in kinds {
+            assert!(one["failure_kinds"][key].as_u64() > Some(0), "{key}: {one}");
+        }
+        let one = untimed(one);
+        // 13 episodes over 2 and 3 threads: shares of unequal length.
+        assert_eq!(
+            one,
+            untimed(run(2, safety)),
+            "1 vs 2 threads, filter {safety}"
+        );
+        assert_eq!(
+            one,
+            untimed(run(3, safety)),
+            "1 vs 3 threads, filter {safety}"
+        );
     }
-    assert_eq!(one["episodes"], 13);
-    assert_eq!(one["command"], "eval");
-    for key in ["mean_travel_time_s", "min_ttc_p5", "median_min_ttc_s"] {
-        assert!(one[key].is_f64(), "{key}: {one}");
-    }
-    for key in ["collision", "off_road", "timeout"] {
-        assert!(one["failure_kinds"][key].as_u64() > Some(0), "{key}: {one}");
-    }
-    let one = untimed(one);
-    // 13 episodes over 2 and 3 threads: shares of unequal length.
-    assert_eq!(one, untimed(run(2)), "1 vs 2 threads");
-    assert_eq!(one, untimed(run(3)), "1 vs 3 threads");
 }
 
 #[test]
@@ -156,9 +171,17 @@ fn eval_equals_hil_sim_episodes_with_the_policy_controller() {
         assert_eq!(ours["safety"], safety);
         assert_eq!(
             ours.as_object().unwrap().len(),
-            theirs.len() + 3,
-            "eval adds command, weights and safety: {ours}"
+            theirs.len() + 4,
+            "eval adds command, weights, safety and safety_filter: {ours}"
         );
+        // What the filter did: every step's command counted, nothing changed with it off.
+        let f = &ours["safety_filter"];
+        assert!(f["commands"].as_u64() > Some(0), "{f}");
+        let changed = ["brake_overrides", "lane_corrections", "unavoidable"]
+            .map(|k| f[k].as_u64().unwrap())
+            .iter()
+            .sum::<u64>();
+        assert_eq!(changed == 0, !safety, "{f}");
     }
 }
 

@@ -156,7 +156,8 @@ fn the_selection_margin_matches_hand_computed_values() {
 /// returns with `rsu-train eval`'s code gives that score.
 #[test]
 fn model_selection_returns_the_best_scored_actors() {
-    // The learning test's run (below), shorter: the deployed score moves over it.
+    // The learning test's run (below), shorter, from a slow start: the deployed score moves
+    // over it.
     let mut cfg = tiny(256, 2);
     cfg.mappo.envs = 16;
     cfg.mappo.eval_every = 0;
@@ -164,7 +165,12 @@ fn model_selection_returns_the_best_scored_actors() {
     cfg.mappo.init_log_std = -1.6;
     cfg.mappo.select_every = 4;
     cfg.mappo.select_episodes = 32;
-    let init = drifting_start();
+    // Any higher score wins here (the margin has its own test above).
+    cfg.mappo.select_z = 0.0;
+    // A start that accelerates too little: the deployed CAVs time out. (A steering offset, as the
+    // learning test's, no longer moves the deployed score: the safety filter's lane guard
+    // corrects it.)
+    let init = offset_start(0, -0.2);
     let mut scores = Vec::new();
     let learner = online::run(&cfg, Some(&init), 4, |_, r| {
         scores.extend(r.select_score);
@@ -443,6 +449,12 @@ fn a_short_run_on_the_trivial_scene_improves_the_return() {
 /// every actor's steering-rate output is pushed by a fixed offset before the squash, so it
 /// drifts to one side and leaves the road about half the time.
 fn drifting_start() -> [weights::WeightFile; 3] {
+    offset_start(1, STEER_OFFSET)
+}
+
+/// The shipped actors with `offset` added to output `k`'s pre-squash bias (0: acceleration,
+/// 1: steering rate).
+fn offset_start(k: usize, offset: f32) -> [weights::WeightFile; 3] {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/default");
     let mut init = runtime::policy::read_dir(&dir).unwrap();
     for f in &mut init {
@@ -451,7 +463,7 @@ fn drifting_start() -> [weights::WeightFile; 3] {
             .iter_mut()
             .find(|t| t.name.as_str() == "head.bias")
             .expect("a head bias");
-        head.data[1] += STEER_OFFSET;
+        head.data[k] += offset;
     }
     init
 }

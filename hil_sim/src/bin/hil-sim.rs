@@ -455,6 +455,7 @@ fn sil_report(session: Session) -> anyhow::Result<serde_json::Value> {
         "stale_frames": rt(|t| t.counters.stale_frames.into()),
         "rt_allocations": rt(|t| t.counters.rt_allocations.into()),
         "safety_overrides": rt(|t| t.counters.safety_overrides.into()),
+        "safety_lane_corrections": rt(|t| t.counters.safety_lane_corrections.into()),
         "tick_us": rt(|t| serde_json::json!(t.tick.summary())),
         "round_trip_us": serde_json::json!(link.stats.round_trip.summary()),
         "sil": serde_json::json!(link.stats),
