@@ -37,8 +37,9 @@
 //! (braking would not help, and the policy may be steering or accelerating out of it). Fallback
 //! commands are checked too: the fallback's gentle braking may not be enough, and then the harder
 //! brake replaces it. Road users that cannot reach the CAV within the horizon at their speeds are
-//! skipped before any prediction, and so are vehicles following the CAV in its lane
-//! ([`follows`]): the rear is theirs to watch. Every command either check changed is flagged
+//! skipped before any prediction, and so are vehicles following the CAV in its lane (behind its
+//! rear bumper, within 45° of its heading, across by at most the two half widths plus
+//! [`FOLLOWER_LATERAL_M`]): the rear is theirs to watch. Every command either check changed is flagged
 //! [`flags::SAFETY_OVERRIDE`]. The filter allocates nothing.
 
 use crate::geometry::{wrap_angle, JunctionGeometry, RoutePath};
