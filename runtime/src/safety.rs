@@ -39,8 +39,8 @@
 //! brake replaces it. Road users that cannot reach the CAV within the horizon at their speeds are
 //! skipped before any prediction, and so are vehicles following the CAV in its lane (behind its
 //! rear bumper, within 45° of its heading, across by at most the two half widths plus
-//! [`FOLLOWER_LATERAL_M`]): the rear is theirs to watch. Every command either check changed is flagged
-//! [`flags::SAFETY_OVERRIDE`]. The filter allocates nothing.
+//! [`FOLLOWER_LATERAL_M`]): the rear is theirs to watch. Every command either check changed is
+//! flagged [`flags::SAFETY_OVERRIDE`]. The filter allocates nothing.
 
 use crate::geometry::{wrap_angle, JunctionGeometry, RoutePath};
 use crate::wire::{flags, BevFrame, BevObject, CavCommand, CommandFrame, ObjectClass};
@@ -345,12 +345,14 @@ impl SafetyFilter {
     /// Keeps `frame`'s object headings as the newest of [`HISTORY`]; a frame older than the
     /// newest kept (a new stream, or a new episode) clears what was kept.
     fn remember(&mut self, frame: &BevFrame) {
-        let newest = self.history[(self.next + HISTORY - 1) % HISTORY];
+        let newest = &self.history[(self.next + HISTORY - 1) % HISTORY];
         if newest.count > 0 && frame.stamp_ns <= newest.stamp_ns {
             if frame.stamp_ns == newest.stamp_ns {
                 return;
             }
-            self.history = [Headings::EMPTY; HISTORY];
+            for h in &mut self.history {
+                h.count = 0;
+            }
         }
         let h = &mut self.history[self.next];
         h.stamp_ns = frame.stamp_ns;
