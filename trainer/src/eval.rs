@@ -11,7 +11,8 @@
 //!
 //! The summary is [`hil_sim::episode::summary`] (every key `hil-sim episodes --json` prints,
 //! among them `failure_rate` with its Wilson interval, `mean_travel_time_s` with its interval,
-//! `min_ttc_p5` and `failure_kinds`) plus `command`, `weights` and `safety`.
+//! `min_ttc_p5` and `failure_kinds`) plus `command`, `weights`, `safety` and `safety_filter`
+//! (what the filter did over all threads: [`hil_sim::sil::FilterStats::to_json`]).
 //!
 //! ```no_run
 //! use trainer::eval::{evaluate, EvalOptions};
