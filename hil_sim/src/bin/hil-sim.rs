@@ -633,10 +633,10 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
         )?;
     }
     let us = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.0} µs"));
-    writeln!(out, "runtime: {} ticks, tick p50 {} / p99 {}, round trip p50 {} / p99 {}, {} deadline misses, {} safety overrides, {} RT allocations",
+    writeln!(out, "runtime: {} ticks, tick p50 {} / p99 {}, round trip p50 {} / p99 {}, {} deadline misses, {} safety overrides (braking), {} lane-guard corrections, {} RT allocations",
         r["ticks"], us(&r["tick_us"]["p50_us"]), us(&r["tick_us"]["p99_us"]),
         us(&r["round_trip_us"]["p50_us"]), us(&r["round_trip_us"]["p99_us"]),
-        r["deadline_misses"], r["safety_overrides"], r["rt_allocations"])?;
+        r["deadline_misses"], r["safety_overrides"], r["safety_lane_corrections"], r["rt_allocations"])?;
     Ok(())
 }
 
