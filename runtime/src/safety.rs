@@ -1,4 +1,4 @@
-//! The safety filter after the policy. Two checks, in this order, on every CAV's command:
+//! The safety filter after the policy. Three checks, in this order, on every CAV's command:
 //!
 //! 1. **Lane guard**: if the command would take the CAV more than
 //!    [`SafetyConfig::lane_limit_m`] from its route's centre line within
@@ -9,7 +9,12 @@
 //!    the junction they set off at 1–3 m/s turning as they would at speed, cut the corner and
 //!    leave the road (the plant's 3 m). That was 80 of 235 failures at 3 CAVs (shipped weights,
 //!    seeds 20001–21000), and most failures on unseen maps.
-//! 2. **Conflict check**: the command (with the guard's steering if it acted) is replaced by
+//! 2. **Headway**: a CAV too close behind a vehicle in its lane, and not pulling away, brakes at
+//!    least gently ([`SafetyConfig::follow_time_gap_s`]). Why: the policies follow 1–2 m behind
+//!    at 6–8 m/s, and when the one ahead brakes hard no brake is late enough to miss. At 3 CAVs
+//!    it cut failures from 7.3 to 6.0 % and from 9.7 to 7.7 % (seeds 20001– and 30001–21000 /
+//!    31000), and left 1–2 CAVs within noise.
+//! 3. **Conflict check**: the command (with the guard's steering if it acted) is replaced by
 //!    braking when it leads into a predicted conflict that braking can still avoid.
 //!
 //! Prediction, over [`SafetyConfig::horizon_s`] in steps of [`SafetyConfig::step_s`]:
@@ -73,6 +78,15 @@ pub struct SafetyConfig {
     pub lane_limit_m: f32,
     /// The lane guard's prediction horizon, s.
     pub lane_horizon_s: f32,
+    /// Headway: a CAV faster than 1 m/s not pulling away from a vehicle ahead in its lane, with
+    /// less than [`SafetyConfig::follow_min_gap_m`] + this many seconds of its speed between
+    /// them (bumper to bumper), brakes at [`SafetyConfig::follow_brake_mps2`] or harder. 0
+    /// switches it off.
+    pub follow_time_gap_s: f32,
+    /// Headway: the gap that is kept at any speed, m.
+    pub follow_min_gap_m: f32,
+    /// Headway: the deceleration it holds a CAV to, m/s² (positive).
+    pub follow_brake_mps2: f32,
 }
 
 impl Default for SafetyConfig {
@@ -88,6 +102,9 @@ impl Default for SafetyConfig {
             max_steer_rate: 0.6,
             lane_limit_m: 0.5,
             lane_horizon_s: 2.0,
+            follow_time_gap_s: 0.8,
+            follow_min_gap_m: 2.0,
+            follow_brake_mps2: 2.0,
         }
     }
 }
@@ -95,7 +112,7 @@ impl Default for SafetyConfig {
 /// What the filter did in one tick.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SafetyOutcome {
-    /// Commands replaced by braking.
+    /// Commands replaced by braking (the conflict check's, or the headway's).
     pub overrides: u8,
     /// Commands with a conflict braking could not avoid.
     pub unavoidable: u8,
@@ -215,17 +232,22 @@ fn overlap(a: &Body, b: &Body, margin: f32) -> bool {
 /// watch, as in RSS): counting it, a follower closing in made the braking plan conflict too, so
 /// the filter let a CAV drive on into a car standing ahead of it.
 fn follows(ego: &BevObject, o: &BevObject) -> bool {
+    in_lane(ego, o).is_some_and(|along| along < -ego.length / 2.0)
+}
+
+/// Where vehicle `o` is along `ego`'s axis, m (its centre; positive ahead), if it is in `ego`'s
+/// lane: within the two half widths plus [`FOLLOWER_LATERAL_M`] of the axis, heading within 45°
+/// of `ego`'s. `None` for pedestrians.
+fn in_lane(ego: &BevObject, o: &BevObject) -> Option<f32> {
     if o.class == ObjectClass::Pedestrian as u8 {
-        return false;
+        return None;
     }
     let (c, s) = (ego.heading.cos(), ego.heading.sin());
     let (dx, dy) = (o.x - ego.x, o.y - ego.y);
     let along = dx * c + dy * s;
     let across = dy * c - dx * s;
     let aligned = (o.heading - ego.heading).cos() > core::f32::consts::FRAC_1_SQRT_2;
-    aligned
-        && along < -ego.length / 2.0
-        && across.abs() < (ego.width + o.width) / 2.0 + FOLLOWER_LATERAL_M
+    (aligned && across.abs() < (ego.width + o.width) / 2.0 + FOLLOWER_LATERAL_M).then_some(along)
 }
 
 /// Lateral slack of [`follows`]'s same-lane test, m.
@@ -261,6 +283,13 @@ impl SafetyFilter {
         check(cfg.max_steer, "max_steer")?;
         check(cfg.max_steer_rate, "max_steer_rate")?;
         check(cfg.lane_horizon_s, "lane_horizon_s")?;
+        check(cfg.follow_brake_mps2, "follow_brake_mps2")?;
+        if !(cfg.follow_time_gap_s.is_finite() && cfg.follow_time_gap_s >= 0.0) {
+            return Err(SafetyError::BadSetting("follow_time_gap_s"));
+        }
+        if !(cfg.follow_min_gap_m.is_finite() && cfg.follow_min_gap_m >= 0.0) {
+            return Err(SafetyError::BadSetting("follow_min_gap_m"));
+        }
         if !(cfg.margin_m.is_finite() && cfg.margin_m >= 0.0) {
             return Err(SafetyError::BadSetting("margin_m"));
         }
@@ -324,13 +353,16 @@ impl SafetyFilter {
                     outcome.lane_corrections += 1;
                 }
             }
+            let held = self.hold_headway(ego, objects, cmd);
             let near = self.near_objects(ego, cmd.accel, objects, frame.stamp_ns);
             if !self.conflict(ego, report.steering, cmd.accel, steering, near) {
+                outcome.overrides += u8::from(held);
                 continue;
             }
             let brake = -self.cfg.brake_mps2;
             if self.conflict(ego, report.steering, brake, Steering::Held(0.0), near) {
                 outcome.unavoidable += 1;
+                outcome.overrides += u8::from(held);
             } else {
                 cmd.accel = brake;
                 cmd.steer_rate = 0.0;
@@ -340,6 +372,31 @@ impl SafetyFilter {
         }
         self.remember(frame);
         outcome
+    }
+
+    /// Headway (see [`SafetyConfig::follow_time_gap_s`]): lowers `cmd`'s acceleration to
+    /// −[`SafetyConfig::follow_brake_mps2`] when `ego` is too close behind a vehicle in its lane
+    /// and not pulling away from it; returns whether it did.
+    fn hold_headway(&self, ego: &BevObject, objects: &[BevObject], cmd: &mut CavCommand) -> bool {
+        let v = ego.speed();
+        let hold = -self.cfg.follow_brake_mps2;
+        if self.cfg.follow_time_gap_s == 0.0 || v <= 1.0 || cmd.accel <= hold {
+            return false;
+        }
+        let (c, s) = (ego.heading.cos(), ego.heading.sin());
+        let keep = self.cfg.follow_min_gap_m + self.cfg.follow_time_gap_s * v;
+        let too_close = objects.iter().any(|o| {
+            o.id != ego.id
+                && in_lane(ego, o).is_some_and(|along| {
+                    let gap = along - (ego.length + o.length) / 2.0;
+                    along > ego.length / 2.0 && gap < keep && v - (o.vx * c + o.vy * s) > -0.5
+                })
+        });
+        if too_close {
+            cmd.accel = hold;
+            cmd.flags |= flags::SAFETY_OVERRIDE;
+        }
+        too_close
     }
 
     /// Keeps `frame`'s object headings as the newest of [`HISTORY`]; a frame older than the
@@ -923,6 +980,56 @@ mod tests {
     }
 
     #[test]
+    fn a_cav_too_close_behind_a_vehicle_in_its_lane_is_held_to_gentle_braking() {
+        // 10 m/s, 8 m behind a car at 9 m/s: a 3.4 m gap against the 2 m + 0.8 s × 10 m/s
+        // kept. No conflict within the 2 s horizon, so only the headway acts.
+        let ahead = car(2, 8.0, 0.1, 0.0, 9.0);
+        let (f, mut out) = scene(0.0, &[ahead]);
+        let o = filter().apply(&f, &map(), &mut out);
+        assert_eq!((o.overrides, o.unavoidable, o.lane_corrections), (1, 0, 0));
+        assert_eq!(
+            out.commands[0].accel,
+            -SafetyConfig::default().follow_brake_mps2
+        );
+        assert_ne!(out.commands[0].flags & flags::SAFETY_OVERRIDE, 0);
+        // Pulling away, in the next lane, or behind: untouched; braking harder already: kept.
+        for other in [
+            car(2, 8.0, 0.1, 0.0, 12.0),
+            car(2, 8.0, 3.5, 0.0, 9.0),
+            car(2, -8.0, 0.0, 0.0, 9.0),
+        ] {
+            let (f, mut out) = scene(0.0, &[other]);
+            let before = out;
+            assert_eq!(
+                filter().apply(&f, &map(), &mut out),
+                SafetyOutcome::default()
+            );
+            assert_eq!(out, before, "{other:?}");
+        }
+        let (f, mut out) = scene(-3.0, &[ahead]);
+        filter().apply(&f, &map(), &mut out);
+        assert_eq!(out.commands[0].accel, -3.0);
+        // Switched off.
+        let mut off = SafetyFilter::new(SafetyConfig {
+            follow_time_gap_s: 0.0,
+            ..SafetyConfig::default()
+        })
+        .unwrap();
+        let (f, mut out) = scene(0.0, &[ahead]);
+        assert_eq!(off.apply(&f, &map(), &mut out), SafetyOutcome::default());
+        assert_eq!(out.commands[0].accel, 0.0);
+        // A car standing 3 m ahead in the lane: too late for any braking to avoid it, but the
+        // headway still brakes (the conflict check leaves the command as it found it).
+        let (f, mut out) = scene(0.0, &[car(2, 7.0, 0.0, 0.0, 0.0)]);
+        let o = filter().apply(&f, &map(), &mut out);
+        assert_eq!((o.overrides, o.unavoidable), (1, 1));
+        assert_eq!(
+            out.commands[0].accel,
+            -SafetyConfig::default().follow_brake_mps2
+        );
+    }
+
+    #[test]
     fn box_overlap_follows_the_boxes_and_the_margin() {
         let a = body(0.0, 0.0, 0.0, 4.0, 2.0, false);
         // Side by side, 2.2 m apart centre to centre: 0.2 m of clearance.
@@ -945,8 +1052,10 @@ mod tests {
 
     #[test]
     fn a_conflict_braking_cannot_avoid_is_counted_and_left_alone() {
-        // A car already 3 m ahead and standing: no braking from 10 m/s stops in time.
-        let standing = car(2, 7.0, 0.0, 0.0, 0.0);
+        // A car already 3 m ahead, standing across the lane: no braking from 10 m/s stops in
+        // time. (Across, so the headway, which would brake for a car standing in the lane, is
+        // not involved.)
+        let standing = car(2, 7.0, 0.0, core::f32::consts::FRAC_PI_2, 0.0);
         let (f, mut out) = scene(0.0, &[standing]);
         let before = out;
         let o = filter().apply(&f, &map(), &mut out);
@@ -1000,6 +1109,27 @@ mod tests {
                     ..SafetyConfig::default()
                 },
                 "brake_mps2",
+            ),
+            (
+                SafetyConfig {
+                    follow_time_gap_s: f32::NAN,
+                    ..SafetyConfig::default()
+                },
+                "follow_time_gap_s",
+            ),
+            (
+                SafetyConfig {
+                    follow_min_gap_m: -1.0,
+                    ..SafetyConfig::default()
+                },
+                "follow_min_gap_m",
+            ),
+            (
+                SafetyConfig {
+                    follow_brake_mps2: 0.0,
+                    ..SafetyConfig::default()
+                },
+                "follow_brake_mps2",
             ),
             (
                 SafetyConfig {
