@@ -325,8 +325,8 @@ impl SafetyFilter {
     }
 
     /// Checks every command of `out` (answering `frame`, which has passed validation, on the
-    /// junction `map`) and replaces the unsafe ones: first the lane guard, then the conflict
-    /// check on what the guard left. Does nothing when the filter is off.
+    /// junction `map`) and replaces the unsafe ones: the lane guard, the headway, then the
+    /// conflict check on what those left (module docs). Does nothing when the filter is off.
     pub fn apply(
         &mut self,
         frame: &BevFrame,
@@ -355,20 +355,19 @@ impl SafetyFilter {
             }
             let held = self.hold_headway(ego, objects, cmd);
             let near = self.near_objects(ego, cmd.accel, objects, frame.stamp_ns);
-            if !self.conflict(ego, report.steering, cmd.accel, steering, near) {
-                outcome.overrides += u8::from(held);
-                continue;
+            let mut braked = false;
+            if self.conflict(ego, report.steering, cmd.accel, steering, near) {
+                let brake = -self.cfg.brake_mps2;
+                if self.conflict(ego, report.steering, brake, Steering::Held(0.0), near) {
+                    outcome.unavoidable += 1;
+                } else {
+                    cmd.accel = brake;
+                    cmd.steer_rate = 0.0;
+                    cmd.flags |= flags::SAFETY_OVERRIDE;
+                    braked = true;
+                }
             }
-            let brake = -self.cfg.brake_mps2;
-            if self.conflict(ego, report.steering, brake, Steering::Held(0.0), near) {
-                outcome.unavoidable += 1;
-                outcome.overrides += u8::from(held);
-            } else {
-                cmd.accel = brake;
-                cmd.steer_rate = 0.0;
-                cmd.flags |= flags::SAFETY_OVERRIDE;
-                outcome.overrides += 1;
-            }
+            outcome.overrides += u8::from(held || braked);
         }
         self.remember(frame);
         outcome
