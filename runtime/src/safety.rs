@@ -17,6 +17,18 @@
 //! 3. **Conflict check**: the command (with the guard's steering if it acted) is replaced by
 //!    braking when it leads into a predicted conflict that braking can still avoid.
 //!
+//! **The CAVs are coordinated**: the RSU commands them all, so it checks them one after another,
+//! the CAV furthest along its route past the junction entry first (then by command index). A CAV
+//! is predicted by its plan: the final command of one checked before it, braking for one checked
+//! after it (which therefore yields), and a CAV whose command conflicts with the plan of one
+//! checked before it brakes even where braking cannot avoid every conflict. Why: predicted at
+//! constant speed as human drivers were, two CAVs meeting in the junction each saw the other
+//! drive into it whatever it did, so both were left alone as unavoidable and crept into each
+//! other; that was 13 of 60 failures at 3 CAVs (seeds 20001–21000). Coordinated, CAV–CAV
+//! collisions fell from 13 / 13 / 13 to 6 / 1 / 1 on seeds 20001–, 30001– and 40001–41000, and
+//! failures at 2 / 3 CAVs from 2.4 / 6.0, 3.2 / 7.7 and 2.9 / 5.4 % to 2.7 / 5.9, 2.7 / 6.2 and
+//! 2.3 / 5.0 %.
+//!
 //! Prediction, over [`SafetyConfig::horizon_s`] in steps of [`SafetyConfig::step_s`]:
 //! - every other BEV road user keeps its perceived speed and its yaw rate: the change of its
 //!   heading over the last [`YAW_BASELINE_S`] of frames the filter has seen (none for
@@ -36,6 +48,10 @@
 //!   sides, so a car parked on the shoulder, 2.9 m from the lane's centre, blocked the lane: the
 //!   filter braked the CAV to a stop beside it and held it there until the episode timed out.
 //!
+//! The CAV's box coming closer than the margin counts as a conflict, except with a body already
+//! that close now: then only touching it does (else every plan beside a standing car conflicts
+//! and a CAV creeping into it is left alone as unavoidable).
+//!
 //! If the command's prediction has a conflict and the braking plan (deceleration
 //! [`SafetyConfig::brake_mps2`], steering held) has none, the command becomes that braking plan.
 //! If braking cannot avoid it either, the command is left alone and counted as unavoidable
@@ -48,7 +64,7 @@
 //! flagged [`flags::SAFETY_OVERRIDE`]. The filter allocates nothing.
 
 use crate::geometry::{wrap_angle, JunctionGeometry, RoutePath};
-use crate::wire::{flags, BevFrame, BevObject, CavCommand, CommandFrame, ObjectClass};
+use crate::wire::{flags, BevFrame, BevObject, CavCommand, CommandFrame, ObjectClass, MAX_CAVS};
 
 /// Radius of a pedestrian's disc, m.
 pub const PEDESTRIAN_RADIUS_M: f32 = 0.5;
@@ -264,6 +280,13 @@ pub struct SafetyFilter {
     history: [Headings; HISTORY],
     /// The slot of `history` the next frame goes into.
     next: usize,
+    /// This tick's CAV plans, by command index: each CAV's bodies over the horizon, under
+    /// braking until its command is final, then under that command.
+    plans: [[Body; MAX_STEPS]; MAX_CAVS],
+    /// How far each plan's centre goes from where the CAV is, m.
+    plan_reach: [f32; MAX_CAVS],
+    /// Each planned CAV's body now.
+    starts: [Body; MAX_CAVS],
 }
 
 impl SafetyFilter {
@@ -316,6 +339,9 @@ impl SafetyFilter {
             near: [Moving::EMPTY; crate::wire::MAX_OBJECTS],
             history: [Headings::EMPTY; HISTORY],
             next: 0,
+            plans: [[Body::EMPTY; MAX_STEPS]; MAX_CAVS],
+            plan_reach: [0.0; MAX_CAVS],
+            starts: [Body::EMPTY; MAX_CAVS],
         })
     }
 
@@ -338,11 +364,41 @@ impl SafetyFilter {
             return outcome;
         }
         let objects = frame.objects();
-        let n = (out.cav_count as usize).min(frame.cavs().len());
-        for (cmd, report) in out.commands[..n].iter_mut().zip(frame.cavs()) {
-            let Some(ego) = objects.iter().find(|o| o.id == report.object_id) else {
+        let reports = frame.cavs();
+        let n = (out.cav_count as usize).min(reports.len()).min(MAX_CAVS);
+        // Each commanded CAV's BEV object, and the order they are checked in: first the one
+        // furthest along its route past the junction entry (ties: the lower index).
+        let mut ego_of: [Option<&BevObject>; MAX_CAVS] = [None; MAX_CAVS];
+        let mut progress = [f32::NEG_INFINITY; MAX_CAVS];
+        let mut order = [0usize; MAX_CAVS];
+        for i in 0..n {
+            let r = &reports[i];
+            ego_of[i] = objects.iter().find(|o| o.id == r.object_id);
+            if let (Some(e), Some(route)) = (ego_of[i], map.route(r.route_entry, r.route_exit)) {
+                progress[i] = route.project([e.x, e.y]).s - route.s_entry();
+            }
+            order[i] = i;
+            // Insertion sort, stable: fewer than MAX_CAVS entries.
+            let mut k = i;
+            while k > 0 && progress[order[k - 1]] < progress[order[k]] {
+                order.swap(k - 1, k);
+                k -= 1;
+            }
+        }
+        // Until its command is final, a CAV is predicted braking: it yields to those checked
+        // before it.
+        let brake = -self.cfg.brake_mps2;
+        for i in 0..n {
+            if let Some(e) = ego_of[i] {
+                self.plan(i, e, reports[i].steering, brake, Steering::Held(0.0));
+            }
+        }
+        let mut done = 0u8;
+        for &i in &order[..n] {
+            let Some(ego) = ego_of[i] else {
                 continue;
             };
+            let (cmd, report) = (&mut out.commands[i], &reports[i]);
             let mut steering = Steering::Held(cmd.steer_rate);
             if let Some(route) = map.route(report.route_entry, report.route_exit) {
                 if self.keep_lane(ego, report.steering, route, cmd) {
@@ -354,23 +410,68 @@ impl SafetyFilter {
                 }
             }
             let held = self.hold_headway(ego, objects, cmd);
-            let near = self.near_objects(ego, cmd.accel, objects, frame.stamp_ns);
+            let near = self.near_objects(ego, cmd.accel, objects, frame.stamp_ns, &ego_of[..n]);
+            let cavs = self.cavs_near(i, ego, cmd.accel, &ego_of[..n]);
             let mut braked = false;
-            if self.conflict(ego, report.steering, cmd.accel, steering, near) {
-                let brake = -self.cfg.brake_mps2;
-                if self.conflict(ego, report.steering, brake, Steering::Held(0.0), near) {
+            let wheel = report.steering;
+            if self.conflict(ego, wheel, cmd.accel, steering, near, cavs) {
+                // A CAV checked before this one planned on it braking: it brakes even where
+                // braking cannot avoid every conflict.
+                let first = cavs & done;
+                let unavoidable = self.conflict(ego, wheel, brake, Steering::Held(0.0), near, cavs)
+                    && (first == 0 || !self.conflict(ego, wheel, cmd.accel, steering, 0, first));
+                if unavoidable {
                     outcome.unavoidable += 1;
                 } else {
                     cmd.accel = brake;
                     cmd.steer_rate = 0.0;
                     cmd.flags |= flags::SAFETY_OVERRIDE;
+                    steering = Steering::Held(0.0);
                     braked = true;
                 }
             }
             outcome.overrides += u8::from(held || braked);
+            self.plan(i, ego, wheel, cmd.accel, steering);
+            done |= 1 << i;
         }
         self.remember(frame);
         outcome
+    }
+
+    /// Keeps in `self.plans[i]` CAV `ego`'s bodies over the horizon under `accel` and
+    /// `steering`, and in `self.plan_reach[i]` how far from its centre now they go.
+    fn plan(&mut self, i: usize, ego: &BevObject, wheel: f32, accel: f32, steering: Steering<'_>) {
+        let mut bodies = [Body::EMPTY; MAX_STEPS];
+        let mut reach = 0.0f32;
+        for (k, (_, b)) in self
+            .rollout(ego, wheel, accel, steering, self.steps)
+            .enumerate()
+        {
+            reach = reach.max((b.c[0] - ego.x).hypot(b.c[1] - ego.y));
+            bodies[k] = b;
+        }
+        self.plans[i] = bodies;
+        self.plan_reach[i] = reach;
+        self.starts[i] = body(ego.x, ego.y, ego.heading, ego.length, ego.width, false);
+    }
+
+    /// The CAVs (a bit per index of `cavs`) whose plans could meet CAV `i` (`ego`) within the
+    /// horizon when it accelerates at most at `accel`: not `ego`, not following it in its lane.
+    fn cavs_near(&self, i: usize, ego: &BevObject, accel: f32, cavs: &[Option<&BevObject>]) -> u8 {
+        let h = self.cfg.horizon_s;
+        let reach = (ego.speed() + accel.max(0.0) * h) * h + ego.length.hypot(ego.width) / 2.0;
+        let mut mask = 0u8;
+        for (j, o) in cavs.iter().enumerate() {
+            let Some(o) = o else {
+                continue;
+            };
+            let r = reach + self.plan_reach[j] + o.length.hypot(o.width) / 2.0 + self.cfg.margin_m;
+            let (dx, dy) = (o.x - ego.x, o.y - ego.y);
+            if j != i && dx * dx + dy * dy <= r * r && !follows(ego, o) {
+                mask |= 1 << j;
+            }
+        }
+        mask
     }
 
     /// Headway (see [`SafetyConfig::follow_time_gap_s`]): lowers `cmd`'s acceleration to
@@ -446,20 +547,22 @@ impl SafetyFilter {
     }
 
     /// Keeps in `self.near` the bodies (at time 0) and velocities of the objects that could meet
-    /// `ego` within the horizon when it accelerates at most at `accel`; returns how many.
+    /// `ego` within the horizon when it accelerates at most at `accel`, leaving out the commanded
+    /// CAVs `cavs` (predicted by their plans); returns how many.
     fn near_objects(
         &mut self,
         ego: &BevObject,
         accel: f32,
         objects: &[BevObject],
         stamp_ns: u64,
+        cavs: &[Option<&BevObject>],
     ) -> usize {
         let h = self.cfg.horizon_s;
         let ego_speed = ego.speed() + accel.max(0.0) * h;
         let ego_half = ego.length.hypot(ego.width) / 2.0;
         let mut n = 0;
         for o in objects {
-            if o.id == ego.id {
+            if o.id == ego.id || cavs.iter().flatten().any(|c| c.id == o.id) {
                 continue;
             }
             let reach = (ego_speed + o.speed()) * h
@@ -483,7 +586,10 @@ impl SafetyFilter {
         n
     }
 
-    /// Whether `ego` under `accel` and `steering` meets any of the `near` kept objects.
+    /// Whether `ego` under `accel` and `steering` meets any of the `near` kept objects or the
+    /// plans of the CAVs in the bit mask `cavs`: comes closer than the margin to one, or, to one
+    /// already that close, touches it (else every plan near a standing car would conflict, and a
+    /// CAV creeping into it would be left alone as unavoidable).
     fn conflict(
         &self,
         ego: &BevObject,
@@ -491,15 +597,39 @@ impl SafetyFilter {
         accel: f32,
         steering: Steering<'_>,
         near: usize,
+        cavs: u8,
     ) -> bool {
-        if near == 0 {
+        if near == 0 && cavs == 0 {
             return false;
         }
+        let now = body(ego.x, ego.y, ego.heading, ego.length, ego.width, false);
+        let margin = |b: &Body| {
+            if overlap(&now, b, self.cfg.margin_m) {
+                0.0
+            } else {
+                self.cfg.margin_m
+            }
+        };
+        let mut near_margin = [0.0f32; crate::wire::MAX_OBJECTS];
+        for (m, n) in self.near[..near].iter().zip(near_margin.iter_mut()) {
+            *n = margin(&m.body);
+        }
+        let mut cav_margin = [0.0f32; MAX_CAVS];
+        for (j, c) in cav_margin.iter_mut().enumerate() {
+            if cavs & (1 << j) != 0 {
+                *c = margin(&self.starts[j]);
+            }
+        }
         self.rollout(ego, wheel, accel, steering, self.steps)
-            .any(|(t, me)| {
+            .enumerate()
+            .any(|(k, (t, me))| {
                 self.near[..near]
                     .iter()
-                    .any(|m| overlap(&me, &m.at(t), self.cfg.margin_m))
+                    .zip(&near_margin)
+                    .any(|(m, &d)| overlap(&me, &m.at(t), d))
+                    || (0..MAX_CAVS).any(|j| {
+                        cavs & (1 << j) != 0 && overlap(&me, &self.plans[j][k], cav_margin[j])
+                    })
             })
     }
 
@@ -792,6 +922,98 @@ mod tests {
             SafetyOutcome::default()
         );
         assert_eq!(out, before);
+    }
+
+    /// Two CAVs on crossing paths, both at 10 m/s and due at the crossing together: CAV 7
+    /// (object 1) on route 0 → 1 from the origin heading east, 5 m past its junction entry; CAV 8
+    /// (object 2) 22 m east and 15 m south, heading north on route 2 → 3 (the line x = 22), 10 m
+    /// before its entry. CAV 7 commanded 1 m/s², CAV 8 to hold its speed.
+    fn crossing_cavs() -> (BevFrame, CommandFrame) {
+        let (mut f, mut out) = scene(
+            1.0,
+            &[car(2, 22.0, -15.0, core::f32::consts::FRAC_PI_2, 10.0)],
+        );
+        f.cavs[0].route_exit = 1;
+        f.push_cav(CavReport {
+            cav_id: 8,
+            object_id: 2,
+            route_entry: 2,
+            route_exit: 3,
+            ..CavReport::EMPTY
+        })
+        .unwrap();
+        out.cav_count = 2;
+        out.commands[1] = CavCommand {
+            cav_id: 8,
+            flags: 0,
+            accel: 0.0,
+            steer_rate: 0.0,
+        };
+        (f, out)
+    }
+
+    /// [`map`] with a second route, 2 → 3, north along x = 22.
+    fn two_routes() -> RouteMap {
+        let mut m = map();
+        let path = RoutePath::new(&[[22.0, -100.0], [22.0, 0.0], [22.0, 100.0]], 95.0, 105.0);
+        m.add_route(2, 3, path.unwrap()).unwrap();
+        m
+    }
+
+    #[test]
+    fn of_two_cavs_meeting_the_one_further_along_goes_and_the_other_yields() {
+        let (f, mut out) = crossing_cavs();
+        let o = filter().apply(&f, &two_routes(), &mut out);
+        assert_eq!((o.overrides, o.unavoidable, o.lane_corrections), (1, 0, 0));
+        let (a, b) = (out.commands[0], out.commands[1]);
+        assert_eq!(
+            (a.accel, a.flags),
+            (1.0, 0),
+            "CAV 7 is further along: it goes"
+        );
+        assert_eq!(
+            (b.accel, b.steer_rate),
+            (-6.0, 0.0),
+            "CAV 8 yields to CAV 7"
+        );
+        assert_ne!(b.flags & flags::SAFETY_OVERRIDE, 0);
+        // Were CAV 8 a human driver (predicted at constant speed), CAV 7 would brake: the
+        // coordination is what lets it through.
+        let (f, mut out) = scene(
+            1.0,
+            &[car(2, 22.0, -15.0, core::f32::consts::FRAC_PI_2, 10.0)],
+        );
+        assert_eq!(filter().apply(&f, &two_routes(), &mut out).overrides, 1);
+        // With CAV 7 on a route the map does not have (no progress), CAV 8 goes first.
+        let (mut f, mut out) = crossing_cavs();
+        f.cavs[0].route_exit = 3;
+        let o = filter().apply(&f, &two_routes(), &mut out);
+        assert_eq!(o.overrides, 1);
+        assert_eq!(out.commands[1].accel, 0.0, "now CAV 8 goes");
+        assert_eq!(out.commands[0].accel, -6.0, "and CAV 7 yields");
+    }
+
+    #[test]
+    fn a_cav_already_within_the_margin_of_a_standing_car_brakes_rather_than_creep_into_it() {
+        // 0.2 m behind a car standing across the lane, creeping at 0.5 m/s: every plan comes
+        // closer than the 0.3 m margin, but braking (0.02 m to a stop) does not touch it.
+        let standing = car(
+            2,
+            4.6 / 2.0 + 1.9 / 2.0 + 0.2,
+            0.0,
+            core::f32::consts::FRAC_PI_2,
+            0.0,
+        );
+        let (f, mut out) = scene_with(car(1, 0.0, 0.0, 0.0, 0.5), 0.3, &[standing]);
+        let o = filter().apply(&f, &map(), &mut out);
+        assert_eq!((o.overrides, o.unavoidable), (1, 0));
+        assert_eq!(out.commands[0].accel, -6.0);
+        // Standing still, it is left alone: nothing touches.
+        let (f, mut out) = scene_with(car(1, 0.0, 0.0, 0.0, 0.0), 0.0, &[standing]);
+        assert_eq!(
+            filter().apply(&f, &map(), &mut out),
+            SafetyOutcome::default()
+        );
     }
 
     #[test]
