@@ -59,7 +59,8 @@ pub struct InProcess {
 
 /// What the safety filter did over a run, summed over every [`InProcess`] sharing it (threads
 /// included): CAV commands the core answered, replaced by braking, whose steering the lane guard
-/// replaced, and left alone with a conflict braking could not avoid.
+/// replaced, raised to clear the junction, and left alone with a conflict braking could not
+/// avoid.
 #[derive(Debug, Default)]
 pub struct FilterStats {
     /// CAV commands answered.
@@ -68,6 +69,8 @@ pub struct FilterStats {
     pub brake_overrides: AtomicU64,
     /// Commands whose steering rate the lane guard replaced.
     pub lane_corrections: AtomicU64,
+    /// Commands raised to clear the junction.
+    pub clearings: AtomicU64,
     /// Commands with a conflict braking could not avoid.
     pub unavoidable: AtomicU64,
 }
@@ -81,6 +84,7 @@ impl FilterStats {
             "commands": n,
             "brake_overrides": self.brake_overrides.load(Ordering::Relaxed),
             "lane_corrections": self.lane_corrections.load(Ordering::Relaxed),
+            "clearings": self.clearings.load(Ordering::Relaxed),
             "unavoidable": self.unavoidable.load(Ordering::Relaxed),
             "brake_override_share": share(&self.brake_overrides),
             "lane_correction_share": share(&self.lane_corrections),
@@ -166,6 +170,7 @@ impl Controller for InProcess {
                 .fetch_add(u64::from(self.answer.cav_count), Ordering::Relaxed);
             add(&s.brake_overrides, summary.safety.overrides);
             add(&s.lane_corrections, summary.safety.lane_corrections);
+            add(&s.clearings, summary.safety.clearings);
             add(&s.unavoidable, summary.safety.unavoidable);
         }
         self.fresh = true;

@@ -1,4 +1,4 @@
-//! The safety filter after the policy. Three checks, in this order, on every CAV's command:
+//! The safety filter after the policy. Four checks, in this order, on every CAV's command:
 //!
 //! 1. **Lane guard**: if the command would take the CAV more than
 //!    [`SafetyConfig::lane_limit_m`] from its route's centre line within
@@ -14,7 +14,17 @@
 //!    at 6–8 m/s, and when the one ahead brakes hard no brake is late enough to miss. At 3 CAVs
 //!    it cut failures from 7.3 to 6.0 % and from 9.7 to 7.7 % (seeds 20001– and 30001–21000 /
 //!    31000), and left 1–2 CAVs within noise.
-//! 3. **Conflict check**: the command (with the guard's steering if it acted) is replaced by
+//! 3. **Clearing**: a CAV inside the junction that has been slower than [`CLEAR_BELOW_MPS`] for
+//!    [`SafetyConfig::clear_after_s`] and that the policy gives less than
+//!    [`SafetyConfig::clear_accel_mps2`] gets that acceleration, tracking its route's centre
+//!    line, when that command has no predicted conflict. Why: the policies sometimes leave a CAV
+//!    standing in the junction with the way clear, commanding ±0.3 m/s², and the human drivers
+//!    waiting for it to clear their way then hold the other CAVs up too: most of the timeouts at
+//!    3 CAVs. Clearing cut failures at 1 / 2 / 3 CAVs from 1.0 / 2.7 / 5.9, 1.4 / 2.7 / 6.2 and
+//!    1.2 / 2.3 / 5.0 % to 0.9 / 2.2 / 5.3, 1.0 / 2.3 / 5.4 and 0.9 / 2.3 / 4.4 % (seeds
+//!    20001–, 30001–, 40001–41000), with 9 more collisions over the 9,000 episodes and 46 fewer
+//!    timeouts. (Without the 3 s wait: 1.2 / 2.3 / 5.8 % on seeds 20001–, and more collisions.)
+//! 4. **Conflict check**: the command (with the earlier checks' changes) is replaced by
 //!    braking when it leads into a predicted conflict that braking can still avoid.
 //!
 //! **The CAVs are coordinated**: the RSU commands them all, so it checks them one after another,
@@ -103,6 +113,12 @@ pub struct SafetyConfig {
     pub follow_min_gap_m: f32,
     /// Headway: the deceleration it holds a CAV to, m/s² (positive).
     pub follow_brake_mps2: f32,
+    /// Clearing: a CAV inside the junction (past its route's entry, before its exit) slower
+    /// than [`CLEAR_BELOW_MPS`] that the policy gives less than this acceleration, m/s², gets
+    /// it, tracking its route, when that has no predicted conflict. 0 switches it off.
+    pub clear_accel_mps2: f32,
+    /// Clearing: how long the CAV must have been slower than [`CLEAR_BELOW_MPS`] first, s.
+    pub clear_after_s: f32,
 }
 
 impl Default for SafetyConfig {
@@ -121,6 +137,8 @@ impl Default for SafetyConfig {
             follow_time_gap_s: 0.8,
             follow_min_gap_m: 2.0,
             follow_brake_mps2: 2.0,
+            clear_accel_mps2: 1.0,
+            clear_after_s: 3.0,
         }
     }
 }
@@ -134,6 +152,8 @@ pub struct SafetyOutcome {
     pub unavoidable: u8,
     /// Commands whose steering rate the lane guard replaced.
     pub lane_corrections: u8,
+    /// Commands of CAVs standing in the junction raised to [`SafetyConfig::clear_accel_mps2`].
+    pub clearings: u8,
 }
 
 /// Why a filter setting was refused.
@@ -266,6 +286,9 @@ fn in_lane(ego: &BevObject, o: &BevObject) -> Option<f32> {
     (aligned && across.abs() < (ego.width + o.width) / 2.0 + FOLLOWER_LATERAL_M).then_some(along)
 }
 
+/// Clearing acts on CAVs slower than this, m/s.
+pub const CLEAR_BELOW_MPS: f32 = 1.0;
+
 /// Lateral slack of [`follows`]'s same-lane test, m.
 pub const FOLLOWER_LATERAL_M: f32 = 0.5;
 
@@ -287,6 +310,9 @@ pub struct SafetyFilter {
     plan_reach: [f32; MAX_CAVS],
     /// Each planned CAV's body now.
     starts: [Body; MAX_CAVS],
+    /// By command index: the CAV id and since when (frame stamp, ns) it has been slower than
+    /// [`CLEAR_BELOW_MPS`] (id `u32::MAX`: not).
+    standing: [(u32, u64); MAX_CAVS],
 }
 
 impl SafetyFilter {
@@ -312,6 +338,12 @@ impl SafetyFilter {
         }
         if !(cfg.follow_min_gap_m.is_finite() && cfg.follow_min_gap_m >= 0.0) {
             return Err(SafetyError::BadSetting("follow_min_gap_m"));
+        }
+        if !(cfg.clear_after_s.is_finite() && cfg.clear_after_s >= 0.0) {
+            return Err(SafetyError::BadSetting("clear_after_s"));
+        }
+        if !(cfg.clear_accel_mps2.is_finite() && cfg.clear_accel_mps2 >= 0.0) {
+            return Err(SafetyError::BadSetting("clear_accel_mps2"));
         }
         if !(cfg.margin_m.is_finite() && cfg.margin_m >= 0.0) {
             return Err(SafetyError::BadSetting("margin_m"));
@@ -342,6 +374,7 @@ impl SafetyFilter {
             plans: [[Body::EMPTY; MAX_STEPS]; MAX_CAVS],
             plan_reach: [0.0; MAX_CAVS],
             starts: [Body::EMPTY; MAX_CAVS],
+            standing: [(u32::MAX, 0); MAX_CAVS],
         })
     }
 
@@ -351,8 +384,9 @@ impl SafetyFilter {
     }
 
     /// Checks every command of `out` (answering `frame`, which has passed validation, on the
-    /// junction `map`) and replaces the unsafe ones: the lane guard, the headway, then the
-    /// conflict check on what those left (module docs). Does nothing when the filter is off.
+    /// junction `map`) and replaces the unsafe ones: the lane guard, the headway, clearing, then
+    /// the conflict check on what those left, the CAVs one after another (module docs). Does
+    /// nothing when the filter is off.
     pub fn apply(
         &mut self,
         frame: &BevFrame,
@@ -410,10 +444,47 @@ impl SafetyFilter {
                 }
             }
             let held = self.hold_headway(ego, objects, cmd);
-            let near = self.near_objects(ego, cmd.accel, objects, frame.stamp_ns, &ego_of[..n]);
-            let cavs = self.cavs_near(i, ego, cmd.accel, &ego_of[..n]);
-            let mut braked = false;
             let wheel = report.steering;
+            // Clearing: a CAV standing in the junction that the policy leaves there.
+            let clear = self.cfg.clear_accel_mps2;
+            let route = map.route(report.route_entry, report.route_exit);
+            let standing = ego.speed() < CLEAR_BELOW_MPS;
+            let since = match self.standing[i] {
+                (id, t) if standing && id == report.cav_id && t <= frame.stamp_ns => t,
+                _ => frame.stamp_ns,
+            };
+            self.standing[i] = if standing {
+                (report.cav_id, since)
+            } else {
+                (u32::MAX, 0)
+            };
+            let stood_s = (frame.stamp_ns - since) as f32 * 1e-9;
+            let stalled = route.filter(|r| {
+                clear > 0.0
+                    && stood_s >= self.cfg.clear_after_s
+                    && progress[i] > 0.0
+                    && progress[i] < r.s_exit() - r.s_entry()
+                    && ego.speed() < CLEAR_BELOW_MPS
+                    && cmd.accel < clear
+            });
+            let reach_accel = if stalled.is_some() {
+                cmd.accel.max(clear)
+            } else {
+                cmd.accel
+            };
+            let near = self.near_objects(ego, reach_accel, objects, frame.stamp_ns, &ego_of[..n]);
+            let cavs = self.cavs_near(i, ego, reach_accel, &ego_of[..n]);
+            if let Some(route) = stalled {
+                if !self.conflict(ego, wheel, clear, Steering::Track(route), near, cavs) {
+                    cmd.accel = clear;
+                    let pose = (ego.x, ego.y, ego.heading, ego.speed());
+                    cmd.steer_rate = self.tracking_rate(pose, wheel, route);
+                    cmd.flags |= flags::SAFETY_OVERRIDE;
+                    steering = Steering::Track(route);
+                    outcome.clearings += 1;
+                }
+            }
+            let mut braked = false;
             if self.conflict(ego, wheel, cmd.accel, steering, near, cavs) {
                 // A CAV checked before this one planned on it braking: it brakes even where
                 // braking cannot avoid every conflict.
@@ -993,6 +1064,61 @@ mod tests {
         assert_eq!(out.commands[0].accel, -6.0, "and CAV 7 yields");
     }
 
+    /// Runs `filter` on the CAV standing at `x` on route 0 → 1 (the junction is x in −5…5),
+    /// commanded nothing, with `others`, once a second for `seconds` s; returns the last outcome
+    /// and command.
+    fn stand(
+        filter: &mut SafetyFilter,
+        x: f32,
+        others: &[BevObject],
+        seconds: u64,
+    ) -> (SafetyOutcome, CavCommand) {
+        let mut last = (SafetyOutcome::default(), CavCommand::EMPTY);
+        for t in 0..=seconds {
+            let (mut f, mut out) = on_route(car(1, x, 0.0, 0.0, 0.0), 0.0, 0.0);
+            for o in others {
+                f.push_object(*o).unwrap();
+            }
+            f.stamp_ns = t * 1_000_000_000;
+            last = (filter.apply(&f, &map(), &mut out), out.commands[0]);
+        }
+        last
+    }
+
+    #[test]
+    fn a_cav_left_standing_in_the_junction_is_moved_on_when_the_way_is_clear() {
+        let (o, c) = stand(&mut filter(), 0.0, &[], 3);
+        assert_eq!(o.clearings, 1);
+        assert_eq!(c.accel, SafetyConfig::default().clear_accel_mps2);
+        assert_ne!(c.flags & flags::SAFETY_OVERRIDE, 0);
+        // Not before it has stood for clear_after_s, not before the junction, not with a car
+        // standing across its way 1 m ahead (1 m/s² covers 2 m in the
+        // horizon), not when switched off.
+        assert_eq!(
+            stand(&mut filter(), 0.0, &[], 2).0,
+            SafetyOutcome::default()
+        );
+        assert_eq!(
+            stand(&mut filter(), -10.0, &[], 3).0,
+            SafetyOutcome::default()
+        );
+        let across = car(
+            2,
+            4.6 / 2.0 + 1.0 + 1.9 / 2.0,
+            0.0,
+            core::f32::consts::FRAC_PI_2,
+            0.0,
+        );
+        let (o, c) = stand(&mut filter(), 0.0, &[across], 3);
+        assert_eq!((o.clearings, c.accel), (0, 0.0));
+        let mut off = SafetyFilter::new(SafetyConfig {
+            clear_accel_mps2: 0.0,
+            ..SafetyConfig::default()
+        })
+        .unwrap();
+        assert_eq!(stand(&mut off, 0.0, &[], 3).0, SafetyOutcome::default());
+    }
+
     #[test]
     fn a_cav_already_within_the_margin_of_a_standing_car_brakes_rather_than_creep_into_it() {
         // 0.2 m behind a car standing across the lane, creeping at 0.5 m/s: every plan comes
@@ -1028,7 +1154,8 @@ mod tests {
             SafetyOutcome {
                 overrides: 1,
                 unavoidable: 0,
-                lane_corrections: 0
+                lane_corrections: 0,
+                clearings: 0
             }
         );
         let c = out.commands[0];
@@ -1285,7 +1412,8 @@ mod tests {
             SafetyOutcome {
                 overrides: 0,
                 unavoidable: 1,
-                lane_corrections: 0
+                lane_corrections: 0,
+                clearings: 0
             }
         );
         assert_eq!(out, before);
@@ -1379,6 +1507,20 @@ mod tests {
                     ..SafetyConfig::default()
                 },
                 "margin_m",
+            ),
+            (
+                SafetyConfig {
+                    clear_accel_mps2: f32::NAN,
+                    ..SafetyConfig::default()
+                },
+                "clear_accel_mps2",
+            ),
+            (
+                SafetyConfig {
+                    clear_after_s: -1.0,
+                    ..SafetyConfig::default()
+                },
+                "clear_after_s",
             ),
             (
                 SafetyConfig {

@@ -352,6 +352,8 @@ pub struct TickRecord {
     pub unavoidable: u8,
     /// Lane-guard corrections.
     pub lane_corrections: u8,
+    /// Junction clearings.
+    pub clearings: u8,
     /// Finished after its deadline.
     pub late: bool,
     /// Slowed on purpose.
@@ -435,6 +437,7 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
             rec.overrides = s.safety.overrides;
             rec.unavoidable = s.safety.unavoidable;
             rec.lane_corrections = s.safety.lane_corrections;
+            rec.clearings = s.safety.clearings;
         }
         let t1 = self.clock.now_ns();
         rec.late = t1 > job.deadline_ns;
@@ -572,6 +575,7 @@ fn fold_tick(t: &mut Telemetry, r: &TickRecord) {
     c.safety_overrides += u64::from(r.overrides);
     c.safety_unavoidable += u64::from(r.unavoidable);
     c.safety_lane_corrections += u64::from(r.lane_corrections);
+    c.safety_clearings += u64::from(r.clearings);
     c.injected_delays += u64::from(r.injected);
     c.rt_allocations = r.allocs.allocs;
     c.rt_frees = r.allocs.frees;

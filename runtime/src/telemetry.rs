@@ -220,6 +220,8 @@ counters! {
     safety_unavoidable,
     /// CAV commands whose steering rate the safety filter's lane guard replaced.
     safety_lane_corrections,
+    /// CAV commands the safety filter raised to clear the junction (a CAV standing in it).
+    safety_clearings,
     /// RT answers that came after their frame had been answered with the fallback; dropped.
     late_answers_dropped,
     /// Ticks slowed on purpose by `--inject-delay-ms`.
@@ -342,6 +344,7 @@ impl Telemetry {
             safety_overrides: 0,
             safety_unavoidable: 0,
             safety_lane_corrections: 0,
+            safety_clearings: 0,
             late_answers_dropped: 0,
             injected_delays: 0,
             rt_allocations: 0,

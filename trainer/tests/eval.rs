@@ -177,10 +177,15 @@ fn eval_equals_hil_sim_episodes_with_the_policy_controller() {
         // What the filter did: every step's command counted, nothing changed with it off.
         let f = &ours["safety_filter"];
         assert!(f["commands"].as_u64() > Some(0), "{f}");
-        let changed = ["brake_overrides", "lane_corrections", "unavoidable"]
-            .map(|k| f[k].as_u64().unwrap())
-            .iter()
-            .sum::<u64>();
+        let changed = [
+            "brake_overrides",
+            "lane_corrections",
+            "clearings",
+            "unavoidable",
+        ]
+        .map(|k| f[k].as_u64().unwrap())
+        .iter()
+        .sum::<u64>();
         assert_eq!(changed == 0, !safety, "{f}");
     }
 }

@@ -456,6 +456,7 @@ fn sil_report(session: Session) -> anyhow::Result<serde_json::Value> {
         "rt_allocations": rt(|t| t.counters.rt_allocations.into()),
         "safety_overrides": rt(|t| t.counters.safety_overrides.into()),
         "safety_lane_corrections": rt(|t| t.counters.safety_lane_corrections.into()),
+        "safety_clearings": rt(|t| t.counters.safety_clearings.into()),
         "tick_us": rt(|t| serde_json::json!(t.tick.summary())),
         "round_trip_us": serde_json::json!(link.stats.round_trip.summary()),
         "sil": serde_json::json!(link.stats),
@@ -633,10 +634,10 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
         )?;
     }
     let us = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.0} µs"));
-    writeln!(out, "runtime: {} ticks, tick p50 {} / p99 {}, round trip p50 {} / p99 {}, {} deadline misses, {} safety overrides (braking), {} lane-guard corrections, {} RT allocations",
+    writeln!(out, "runtime: {} ticks, tick p50 {} / p99 {}, round trip p50 {} / p99 {}, {} deadline misses, {} safety overrides (braking), {} lane-guard corrections, {} junction clearings, {} RT allocations",
         r["ticks"], us(&r["tick_us"]["p50_us"]), us(&r["tick_us"]["p99_us"]),
         us(&r["round_trip_us"]["p50_us"]), us(&r["round_trip_us"]["p99_us"]),
-        r["deadline_misses"], r["safety_overrides"], r["safety_lane_corrections"], r["rt_allocations"])?;
+        r["deadline_misses"], r["safety_overrides"], r["safety_lane_corrections"], r["safety_clearings"], r["rt_allocations"])?;
     Ok(())
 }
 
