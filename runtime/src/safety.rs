@@ -17,13 +17,15 @@
 //! 3. **Clearing**: a CAV inside the junction that has been slower than [`CLEAR_BELOW_MPS`] for
 //!    [`SafetyConfig::clear_after_s`] and that the policy gives less than
 //!    [`SafetyConfig::clear_accel_mps2`] gets that acceleration, tracking its route's centre
-//!    line, when that command has no predicted conflict. Why: the policies sometimes leave a CAV
-//!    standing in the junction with the way clear, commanding ±0.3 m/s², and the human drivers
-//!    waiting for it to clear their way then hold the other CAVs up too: most of the timeouts at
-//!    3 CAVs. Clearing cut failures at 1 / 2 / 3 CAVs from 1.0 / 2.7 / 5.9, 1.4 / 2.7 / 6.2 and
-//!    1.2 / 2.3 / 5.0 % to 0.9 / 2.2 / 5.3, 1.0 / 2.3 / 5.4 and 0.9 / 2.3 / 4.4 % (seeds
-//!    20001–, 30001–, 40001–41000), with 9 more collisions over the 9,000 episodes and 46 fewer
-//!    timeouts. (Without the 3 s wait: 1.2 / 2.3 / 5.8 % on seeds 20001–, and more collisions.)
+//!    line, when that command keeps [`CLEAR_MARGIN_M`] from every predicted road user. Why: the
+//!    policies sometimes leave a CAV standing in the junction with the way clear, commanding
+//!    ±0.3 m/s², and the human drivers waiting for it to clear their way then hold the other
+//!    CAVs up too: most of the timeouts at 3 CAVs. Clearing cut failures at 1 / 2 / 3 CAVs from
+//!    1.0 / 2.7 / 5.9, 1.4 / 2.7 / 6.2 and 1.2 / 2.3 / 5.0 % to 0.9 / 2.3 / 5.2, 1.0 / 2.3 / 5.6
+//!    and 0.9 / 2.1 / 4.2 % (seeds 20001–, 30001–, 40001–41000): 38 fewer timeouts and 1 more
+//!    collision over the 9,000 episodes. With the conflict check's 0.3 m instead of 1 m it
+//!    cleared more often, for 8 more collisions and as many fewer timeouts; without the 3 s wait
+//!    it failed 1.2 / 2.3 / 5.8 % on seeds 20001–, with more collisions.
 //! 4. **Conflict check**: the command (with the earlier checks' changes) is replaced by
 //!    braking when it leads into a predicted conflict that braking can still avoid.
 //!
@@ -288,6 +290,8 @@ fn in_lane(ego: &BevObject, o: &BevObject) -> Option<f32> {
 
 /// Clearing acts on CAVs slower than this, m/s.
 pub const CLEAR_BELOW_MPS: f32 = 1.0;
+/// Clearing's command must keep this far from every other road user over the horizon, m.
+pub const CLEAR_MARGIN_M: f32 = 1.0;
 
 /// Lateral slack of [`follows`]'s same-lane test, m.
 pub const FOLLOWER_LATERAL_M: f32 = 0.5;
@@ -475,7 +479,15 @@ impl SafetyFilter {
             let near = self.near_objects(ego, reach_accel, objects, frame.stamp_ns, &ego_of[..n]);
             let cavs = self.cavs_near(i, ego, reach_accel, &ego_of[..n]);
             if let Some(route) = stalled {
-                if !self.conflict(ego, wheel, clear, Steering::Track(route), near, cavs) {
+                let wide = |_: &Body| CLEAR_MARGIN_M;
+                if !self.meets(
+                    ego,
+                    wheel,
+                    clear,
+                    Steering::Track(route),
+                    (near, cavs),
+                    wide,
+                ) {
                     cmd.accel = clear;
                     let pose = (ego.x, ego.y, ego.heading, ego.speed());
                     cmd.steer_rate = self.tracking_rate(pose, wheel, route);
@@ -670,9 +682,6 @@ impl SafetyFilter {
         near: usize,
         cavs: u8,
     ) -> bool {
-        if near == 0 && cavs == 0 {
-            return false;
-        }
         let now = body(ego.x, ego.y, ego.heading, ego.length, ego.width, false);
         let margin = |b: &Body| {
             if overlap(&now, b, self.cfg.margin_m) {
@@ -681,6 +690,23 @@ impl SafetyFilter {
                 self.cfg.margin_m
             }
         };
+        self.meets(ego, wheel, accel, steering, (near, cavs), margin)
+    }
+
+    /// Whether `ego` under `accel` and `steering` comes closer to one of the `near` kept objects
+    /// or the plans of the CAVs in the bit mask `cavs` than `margin` of its body now.
+    fn meets(
+        &self,
+        ego: &BevObject,
+        wheel: f32,
+        accel: f32,
+        steering: Steering<'_>,
+        (near, cavs): (usize, u8),
+        margin: impl Fn(&Body) -> f32,
+    ) -> bool {
+        if near == 0 && cavs == 0 {
+            return false;
+        }
         let mut near_margin = [0.0f32; crate::wire::MAX_OBJECTS];
         for (m, n) in self.near[..near].iter().zip(near_margin.iter_mut()) {
             *n = margin(&m.body);
