@@ -38,6 +38,14 @@ pub trait JunctionGeometry {
     fn contains(&self, p: [f32; 2]) -> bool;
     /// The route from approach `entry` to approach `exit`, if the map has that movement.
     fn route(&self, entry: u8, exit: u8) -> Option<&RoutePath>;
+    /// How many routes [`JunctionGeometry::route_by_index`] has (none unless implemented).
+    fn route_count(&self) -> usize {
+        0
+    }
+    /// Route `k`, of [`JunctionGeometry::route_count`].
+    fn route_by_index(&self, _k: usize) -> Option<&RoutePath> {
+        None
+    }
 }
 
 /// Why a route or map could not be built.
@@ -192,6 +200,27 @@ impl RoutePath {
         )
     }
 
+    /// For `s0 + k ds` (k = 1, 2, … `out.len()`): the centre-line point and heading there, past
+    /// the end straight on along the last segment (one walk along the path, not a search per
+    /// point).
+    pub fn walk(&self, s0: f32, ds: f32, out: &mut [([f32; 2], f32)]) {
+        let n = self.points.len();
+        let mut i = 0;
+        for (k, o) in out.iter_mut().enumerate() {
+            let s = s0 + (k + 1) as f32 * ds;
+            while i + 2 < n && self.s[i + 1] < s {
+                i += 1;
+            }
+            let (a, b) = (self.points[i], self.points[i + 1]);
+            let seg = self.s[i + 1] - self.s[i];
+            let t = ((s - self.s[i]) / seg).max(0.0);
+            *o = (
+                [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])],
+                segment_heading(a, b),
+            );
+        }
+    }
+
     /// Heading of the centre line at arc length `s` (clamped to the path), rad.
     pub fn heading_at(&self, s: f32) -> f32 {
         let n = self.points.len();
@@ -315,6 +344,14 @@ impl JunctionGeometry for RouteMap {
             .iter()
             .find(|r| r.0 == entry && r.1 == exit)
             .map(|r| &r.2)
+    }
+
+    fn route_count(&self) -> usize {
+        self.routes.len()
+    }
+
+    fn route_by_index(&self, k: usize) -> Option<&RoutePath> {
+        self.routes.get(k).map(|r| &r.2)
     }
 }
 

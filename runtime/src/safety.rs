@@ -302,7 +302,14 @@ pub struct SafetyFilter {
     cfg: SafetyConfig,
     steps: usize,
     lane_steps: usize,
-    near: [Moving; crate::wire::MAX_OBJECTS],
+    near: [Moving; MAX_NEAR],
+    /// This tick's route hypotheses: each one's bodies at the prediction steps (`steps` per
+    /// hypothesis), for [`Moving::hyp`].
+    hyps: Box<[Body]>,
+    /// How many of `hyps` this tick has.
+    hyp_count: usize,
+    /// By object index in the frame: its first hypothesis and how many it has.
+    obj_hyps: [(u16, u8); crate::wire::MAX_OBJECTS],
     /// The headings of the last [`HISTORY`] frames' objects, for their yaw rates.
     history: [Headings; HISTORY],
     /// The slot of `history` the next frame goes into.
@@ -372,7 +379,10 @@ impl SafetyFilter {
             cfg,
             steps,
             lane_steps,
-            near: [Moving::EMPTY; crate::wire::MAX_OBJECTS],
+            near: [Moving::EMPTY; MAX_NEAR],
+            hyps: vec![Body::EMPTY; MAX_HYPS * steps].into_boxed_slice(),
+            hyp_count: 0,
+            obj_hyps: [(0, 0); crate::wire::MAX_OBJECTS],
             history: [Headings::EMPTY; HISTORY],
             next: 0,
             plans: [[Body::EMPTY; MAX_STEPS]; MAX_CAVS],
@@ -431,6 +441,7 @@ impl SafetyFilter {
                 self.plan(i, e, reports[i].steering, brake, Steering::Held(0.0));
             }
         }
+        self.route_hypotheses(objects, map, &ego_of[..n]);
         let mut done = 0u8;
         for &i in &order[..n] {
             let Some(ego) = ego_of[i] else {
@@ -629,9 +640,60 @@ impl SafetyFilter {
         0.0
     }
 
-    /// Keeps in `self.near` the bodies (at time 0) and velocities of the objects that could meet
+    /// Finds, for every vehicle of `objects` (not the commanded CAVs `cavs`) moving at least
+    /// [`ROUTE_MIN_SPEED_MPS`], the map's routes it is on (within [`ROUTE_MATCH_M`] of the centre
+    /// line, heading within [`ROUTE_MATCH_RAD`] of it; at most [`MAX_ROUTE_HYPS`]) and predicts it
+    /// along each at its speed, keeping its offset from the line.
+    fn route_hypotheses(
+        &mut self,
+        objects: &[BevObject],
+        map: &impl JunctionGeometry,
+        cavs: &[Option<&BevObject>],
+    ) {
+        self.hyp_count = 0;
+        let (steps, dt) = (self.steps, self.cfg.step_s);
+        let mut line = [([0.0f32; 2], 0.0f32); MAX_STEPS];
+        for (oi, o) in objects.iter().enumerate() {
+            self.obj_hyps[oi] = (0, 0);
+            let v = o.speed();
+            if o.class == ObjectClass::Pedestrian as u8
+                || v < ROUTE_MIN_SPEED_MPS
+                || cavs.iter().flatten().any(|c| c.id == o.id)
+            {
+                continue;
+            }
+            let first = self.hyp_count;
+            for k in 0..map.route_count() {
+                if self.hyp_count - first >= MAX_ROUTE_HYPS || self.hyp_count >= MAX_HYPS {
+                    break;
+                }
+                let Some(route) = map.route_by_index(k) else {
+                    continue;
+                };
+                let p = route.project([o.x, o.y]);
+                if p.lateral.abs() > ROUTE_MATCH_M
+                    || wrap_angle(o.heading - p.heading).abs() > ROUTE_MATCH_RAD
+                    || p.s >= route.length()
+                {
+                    continue;
+                }
+                route.walk(p.s, v * dt, &mut line[..steps]);
+                let out = &mut self.hyps[self.hyp_count * steps..][..steps];
+                for (b, &(c, h)) in out.iter_mut().zip(&line[..steps]) {
+                    let (sin, cos) = h.sin_cos();
+                    let (x, y) = (c[0] - p.lateral * sin, c[1] + p.lateral * cos);
+                    *b = body(x, y, h, o.length, o.width, false);
+                }
+                self.hyp_count += 1;
+            }
+            self.obj_hyps[oi] = (first as u16, (self.hyp_count - first) as u8);
+        }
+    }
+
+    /// Keeps in `self.near` the bodies (at time 0) and predictions of the objects that could meet
     /// `ego` within the horizon when it accelerates at most at `accel`, leaving out the commanded
-    /// CAVs `cavs` (predicted by their plans); returns how many.
+    /// CAVs `cavs` (predicted by their plans); a vehicle on routes of the map once per route
+    /// (this tick's route hypotheses), others at constant speed and yaw rate. Returns how many.
     fn near_objects(
         &mut self,
         ego: &BevObject,
@@ -644,7 +706,7 @@ impl SafetyFilter {
         let ego_speed = ego.speed() + accel.max(0.0) * h;
         let ego_half = ego.length.hypot(ego.width) / 2.0;
         let mut n = 0;
-        for o in objects {
+        for (oi, o) in objects.iter().enumerate() {
             if o.id == ego.id || cavs.iter().flatten().any(|c| c.id == o.id) {
                 continue;
             }
@@ -654,19 +716,43 @@ impl SafetyFilter {
                 + self.cfg.margin_m
                 + 2.0 * PEDESTRIAN_RADIUS_M;
             let (dx, dy) = (o.x - ego.x, o.y - ego.y);
-            if dx * dx + dy * dy <= reach * reach && !follows(ego, o) {
-                let ped = o.class == ObjectClass::Pedestrian as u8;
-                let b = body(o.x, o.y, o.heading, o.length, o.width, ped);
-                let yaw = if ped { 0.0 } else { self.yaw_rate(o, stamp_ns) };
-                self.near[n] = Moving {
-                    body: b,
-                    vel: [o.vx, o.vy],
-                    yaw,
-                };
-                n += 1;
+            if dx * dx + dy * dy > reach * reach || follows(ego, o) {
+                continue;
             }
+            let ped = o.class == ObjectClass::Pedestrian as u8;
+            let b = body(o.x, o.y, o.heading, o.length, o.width, ped);
+            let (first, count) = self.obj_hyps[oi];
+            if count > 0 {
+                for k in 0..count as u16 {
+                    self.near[n] = Moving {
+                        body: b,
+                        vel: [o.vx, o.vy],
+                        yaw: 0.0,
+                        hyp: first + k,
+                    };
+                    n += 1;
+                }
+                continue;
+            }
+            let yaw = if ped { 0.0 } else { self.yaw_rate(o, stamp_ns) };
+            self.near[n] = Moving {
+                body: b,
+                vel: [o.vx, o.vy],
+                yaw,
+                hyp: NO_HYP,
+            };
+            n += 1;
         }
         n
+    }
+
+    /// `m`'s body at prediction step `k` (time `t`).
+    fn body_at(&self, m: &Moving, k: usize, t: f32) -> Body {
+        if m.hyp == NO_HYP {
+            m.at(t)
+        } else {
+            self.hyps[m.hyp as usize * self.steps + k]
+        }
     }
 
     /// Whether `ego` under `accel` and `steering` meets any of the `near` kept objects or the
@@ -707,7 +793,7 @@ impl SafetyFilter {
         if near == 0 && cavs == 0 {
             return false;
         }
-        let mut near_margin = [0.0f32; crate::wire::MAX_OBJECTS];
+        let mut near_margin = [0.0f32; MAX_NEAR];
         for (m, n) in self.near[..near].iter().zip(near_margin.iter_mut()) {
             *n = margin(&m.body);
         }
@@ -723,7 +809,7 @@ impl SafetyFilter {
                 self.near[..near]
                     .iter()
                     .zip(&near_margin)
-                    .any(|(m, &d)| overlap(&me, &m.at(t), d))
+                    .any(|(m, &d)| overlap(&me, &self.body_at(m, k, t), d))
                     || (0..MAX_CAVS).any(|j| {
                         cavs & (1 << j) != 0 && overlap(&me, &self.plans[j][k], cav_margin[j])
                     })
@@ -807,6 +893,20 @@ impl SafetyFilter {
     }
 }
 
+/// Route hypotheses are made for vehicles at least this fast, m/s.
+pub const ROUTE_MIN_SPEED_MPS: f32 = 1.0;
+/// A vehicle is on a route when within this of its centre line, m ...
+pub const ROUTE_MATCH_M: f32 = 1.2;
+/// ... and heading within this of it, rad.
+pub const ROUTE_MATCH_RAD: f32 = 0.6;
+/// Most route hypotheses per vehicle.
+pub const MAX_ROUTE_HYPS: usize = 3;
+/// Most route hypotheses per tick (vehicles beyond them are predicted at constant speed and
+/// yaw rate).
+pub const MAX_HYPS: usize = 96;
+/// Capacity of the filter's near road users: every object, each with its hypotheses.
+const MAX_NEAR: usize = crate::wire::MAX_OBJECTS * MAX_ROUTE_HYPS;
+
 /// Frames of object headings the filter keeps for yaw rates.
 pub const HISTORY: usize = 8;
 /// How far back the yaw rate looks, s (the BEV's heading noise, 0.02 rad in the plant, gives
@@ -843,13 +943,20 @@ struct Moving {
     body: Body,
     vel: [f32; 2],
     yaw: f32,
+    /// Its route hypothesis (an index into the tick's hypotheses), or [`NO_HYP`]: predicted
+    /// from `vel` and `yaw`.
+    hyp: u16,
 }
+
+/// [`Moving::hyp`] of a road user predicted at constant speed and yaw rate.
+const NO_HYP: u16 = u16::MAX;
 
 impl Moving {
     const EMPTY: Moving = Moving {
         body: Body::EMPTY,
         vel: [0.0; 2],
         yaw: 0.0,
+        hyp: NO_HYP,
     };
 
     /// Its body after `t` s.
@@ -1262,6 +1369,7 @@ mod tests {
             body: body(0.0, 0.0, 0.0, 4.0, 2.0, false),
             vel: [5.0, 0.0],
             yaw: 0.5,
+            hyp: NO_HYP,
         };
         let near = |b: Body, c: [f32; 2], u: [f32; 2]| {
             (b.c[0] - c[0]).hypot(b.c[1] - c[1]) < 1e-3
@@ -1351,6 +1459,66 @@ mod tests {
         let before = out;
         assert_eq!(seen.apply(&f, &map(), &mut out), SafetyOutcome::default());
         assert_eq!(out, before);
+    }
+
+    #[test]
+    fn a_car_on_a_route_of_the_map_is_predicted_along_each_route_it_may_take() {
+        // The car of the test above, not yet turning: north at 6 m/s, 12 m right of the CAV's
+        // path and 20 m ahead. At constant velocity it crosses the path as the CAV gets there.
+        let car_north = car(2, 20.0, -12.0, core::f32::consts::FRAC_PI_2, 6.0);
+        let (f, mut out) = scene(0.0, &[car_north]);
+        assert_eq!(filter().apply(&f, &map(), &mut out).overrides, 1);
+        // On the map its lane turns right, east along y = −10, 1 m on: predicted along it, the
+        // car stays 10 m clear of the CAV.
+        let turn = RoutePath::new(
+            &[[20.0, -100.0], [20.0, -11.0], [21.0, -10.0], [100.0, -10.0]],
+            80.0,
+            95.0,
+        );
+        let mut m = map();
+        m.add_route(2, 0, turn.unwrap()).unwrap();
+        let (f, mut out) = scene(0.0, &[car_north]);
+        let before = out;
+        assert_eq!(filter().apply(&f, &m, &mut out), SafetyOutcome::default());
+        assert_eq!(out, before);
+        // If the lane also goes straight on, across the CAV's path, either may be taken: brake.
+        let straight = RoutePath::new(&[[20.0, -100.0], [20.0, 100.0]], 95.0, 105.0);
+        m.add_route(2, 3, straight.unwrap()).unwrap();
+        let (f, mut out) = scene(0.0, &[car_north]);
+        assert_eq!(filter().apply(&f, &m, &mut out).overrides, 1);
+        // A car off every route (here 2 m beside the lanes) keeps its constant velocity.
+        let (f, mut out) = scene(
+            0.0,
+            &[car(2, 22.0, -12.0, core::f32::consts::FRAC_PI_2, 6.0)],
+        );
+        let mut turn_only = map();
+        let turn = RoutePath::new(
+            &[[20.0, -100.0], [20.0, -11.0], [21.0, -10.0], [100.0, -10.0]],
+            80.0,
+            95.0,
+        );
+        turn_only.add_route(2, 0, turn.unwrap()).unwrap();
+        assert_eq!(filter().apply(&f, &turn_only, &mut out).overrides, 1);
+    }
+
+    #[test]
+    fn walking_a_route_gives_its_points_and_goes_straight_on_past_its_end() {
+        let r = RoutePath::new(&[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]], 0.0, 20.0).unwrap();
+        let mut out = [([0.0f32; 2], 0.0f32); 4];
+        r.walk(4.0, 5.0, &mut out);
+        let want = [
+            ([9.0, 0.0], 0.0),
+            ([10.0, 4.0], 1.0),
+            ([10.0, 9.0], 1.0),
+            ([10.0, 14.0], 1.0),
+        ];
+        for ((p, h), (q, k)) in out.iter().zip(want) {
+            assert!(
+                (p[0] - q[0]).abs() < 1e-4 && (p[1] - q[1]).abs() < 1e-4,
+                "{p:?} vs {q:?}"
+            );
+            assert!((h - k * core::f32::consts::FRAC_PI_2).abs() < 1e-4);
+        }
     }
 
     #[test]
