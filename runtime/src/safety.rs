@@ -42,6 +42,15 @@
 //! 2.3 / 5.0 %.
 //!
 //! Prediction, over [`SafetyConfig::horizon_s`] in steps of [`SafetyConfig::step_s`]:
+//! - a vehicle on one or more of the map's routes (within [`ROUTE_MATCH_M`] of the centre line,
+//!   heading within [`ROUTE_MATCH_RAD`], at least [`ROUTE_MIN_SPEED_MPS`]) is predicted along
+//!   each of them at its speed, keeping its offset from the line: one hypothesis per route, a
+//!   conflict with any counts. Why: a car approaching the junction was predicted straight on
+//!   until it began to turn, and by then a CAV that had crept past its stop line stood in the
+//!   turn's sweep (about half the collisions with cars at 3 CAVs). Along the routes, failures at
+//!   1 CAV fell from 28 to 23 of 3,000 and at 2–3 CAVs stayed level, 217 to 214 of 6,000 (seeds
+//!   20001–, 30001–, 40001–41000); also predicting those vehicles at constant yaw rate was worse
+//!   (31 and 219);
 //! - every other BEV road user keeps its perceived speed and its yaw rate: the change of its
 //!   heading over the last [`YAW_BASELINE_S`] of frames the filter has seen (none for
 //!   pedestrians and below [`YAW_MIN_SPEED_MPS`]; at most [`MAX_YAW_RATE`], and the turn ends
@@ -61,8 +70,9 @@
 //!   filter braked the CAV to a stop beside it and held it there until the episode timed out.
 //!
 //! The CAV's box coming closer than the margin counts as a conflict, except with a body already
-//! that close now: then only touching it does (else every plan beside a standing car conflicts
-//! and a CAV creeping into it is left alone as unavoidable).
+//! that close now: then coming closer than [`INNER_MARGIN_M`] does, or for one closer still
+//! touching it (else every plan beside a standing car conflicts and a CAV creeping into it is
+//! left alone as unavoidable).
 //!
 //! If the command's prediction has a conflict and the braking plan (deceleration
 //! [`SafetyConfig::brake_mps2`], steering held) has none, the command becomes that braking plan.
@@ -756,9 +766,10 @@ impl SafetyFilter {
     }
 
     /// Whether `ego` under `accel` and `steering` meets any of the `near` kept objects or the
-    /// plans of the CAVs in the bit mask `cavs`: comes closer than the margin to one, or, to one
-    /// already that close, touches it (else every plan near a standing car would conflict, and a
-    /// CAV creeping into it would be left alone as unavoidable).
+    /// plans of the CAVs in the bit mask `cavs`: comes closer than the margin to one; to one
+    /// already that close, closer than [`INNER_MARGIN_M`]; to one closer still, touches it (else
+    /// every plan near a standing car would conflict, and a CAV creeping into it would be left
+    /// alone as unavoidable).
     fn conflict(
         &self,
         ego: &BevObject,
@@ -770,10 +781,12 @@ impl SafetyFilter {
     ) -> bool {
         let now = body(ego.x, ego.y, ego.heading, ego.length, ego.width, false);
         let margin = |b: &Body| {
-            if overlap(&now, b, self.cfg.margin_m) {
-                0.0
-            } else {
+            if !overlap(&now, b, self.cfg.margin_m) {
                 self.cfg.margin_m
+            } else if !overlap(&now, b, INNER_MARGIN_M) {
+                INNER_MARGIN_M
+            } else {
+                0.0
             }
         };
         self.meets(ego, wheel, accel, steering, (near, cavs), margin)
@@ -892,6 +905,12 @@ impl SafetyFilter {
         })
     }
 }
+
+/// The clearance kept from a body already within the margin, m (closer than this, only
+/// touching counts). 0.1 against 0: 3 fewer failures of 9,000 (seeds 20001–, 30001–,
+/// 40001–41000 at 1–3 CAVs), CAV–CAV collisions 10 → 7; within noise, and it leaves room for the
+/// prediction's error.
+pub const INNER_MARGIN_M: f32 = 0.1;
 
 /// Route hypotheses are made for vehicles at least this fast, m/s.
 pub const ROUTE_MIN_SPEED_MPS: f32 = 1.0;
