@@ -82,6 +82,11 @@ impl core::fmt::Display for GeometryError {
 
 impl std::error::Error for GeometryError {}
 
+/// Rounding slack of [`RoutePath::project`]'s segment skipping, m.
+const PROJECT_SLACK_M: f32 = 1e-3;
+/// Segments per block of [`RoutePath::project`]'s skipping.
+const BLOCK: usize = 8;
+
 /// A route's centre line: a polyline from the start of the control zone through the junction to
 /// the end of the exit lane, with the arc lengths where it enters and leaves the junction area.
 #[derive(Clone, Debug, PartialEq)]
@@ -89,6 +94,8 @@ pub struct RoutePath {
     points: HVec<[f32; 2], MAX_PATH_POINTS>,
     /// Cumulative arc length at each point.
     s: HVec<f32, MAX_PATH_POINTS>,
+    /// Per [`BLOCK`] segments: a centre and the radius about it that covers them.
+    blocks: HVec<([f32; 2], f32), { MAX_PATH_POINTS / BLOCK + 1 }>,
     s_entry: f32,
     s_exit: f32,
 }
@@ -127,9 +134,32 @@ impl RoutePath {
         if !(0.0 <= s_entry && s_entry <= s_exit && s_exit <= acc + 1e-3) {
             return Err(GeometryError::BadJunctionSpan);
         }
+        let mut blocks = HVec::new();
+        for chunk in pts
+            .windows(2)
+            .collect::<HVec<_, MAX_PATH_POINTS>>()
+            .chunks(BLOCK)
+        {
+            let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+            for q in chunk.iter().flat_map(|w| w.iter()) {
+                lo = [lo[0].min(q[0]), lo[1].min(q[1])];
+                hi = [hi[0].max(q[0]), hi[1].max(q[1])];
+            }
+            let c = [(lo[0] + hi[0]) * 0.5, (lo[1] + hi[1]) * 0.5];
+            let r = chunk
+                .iter()
+                .flat_map(|w| w.iter())
+                .map(|q| (q[0] - c[0]).hypot(q[1] - c[1]))
+                .fold(0.0f32, f32::max);
+            // At most 63 segments in blocks of BLOCK: within capacity.
+            blocks
+                .push((c, r))
+                .map_err(|_| GeometryError::OverCapacity)?;
+        }
         Ok(RoutePath {
             points: pts,
             s,
+            blocks,
             s_entry,
             s_exit,
         })
@@ -160,20 +190,33 @@ impl RoutePath {
         segment_heading(self.points[0], self.points[1])
     }
 
-    /// The nearest point of the centre line to `p`.
+    /// The nearest point of the centre line to `p` (the first segment's, on a tie).
     pub fn project(&self, p: [f32; 2]) -> Projection {
+        // Every point of a block of segments is within its radius of its centre, so the nearest
+        // segment is no farther than the least (distance to a centre + radius): `limit`. A
+        // block, or a segment (its midpoint's distance less its half length), that cannot come
+        // within `limit` (plus a slack for rounding) is skipped; the segments left are scanned
+        // in order, so the same segment wins as in a full scan.
+        let d2 = |q: [f32; 2]| (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
+        let limit = self
+            .blocks
+            .iter()
+            .map(|&(c, r)| d2(c).sqrt() + r)
+            .fold(f32::INFINITY, f32::min)
+            + PROJECT_SLACK_M;
+        let n = self.points.len() - 1;
         let mut best = (f32::INFINITY, 0.0f32, 0.0f32, 0usize);
-        for i in 0..self.points.len() - 1 {
-            let (a, b) = (self.points[i], self.points[i + 1]);
-            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-            let len2 = dx * dx + dy * dy;
-            let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0);
-            let (cx, cy) = (a[0] + t * dx, a[1] + t * dy);
-            let d2 = (p[0] - cx).powi(2) + (p[1] - cy).powi(2);
-            if d2 < best.0 {
-                let cross = dx * (p[1] - a[1]) - dy * (p[0] - a[0]);
-                let lateral = d2.sqrt().copysign(cross);
-                best = (d2, self.s[i] + t * len2.sqrt(), lateral, i);
+        for (k, &(c, r)) in self.blocks.iter().enumerate() {
+            if d2(c) > (limit + r).powi(2) {
+                continue;
+            }
+            for i in k * BLOCK..((k + 1) * BLOCK).min(n) {
+                let (a, b) = (self.points[i], self.points[i + 1]);
+                let half = 0.5 * (self.s[i + 1] - self.s[i]);
+                if d2([(a[0] + b[0]) * 0.5, (a[1] + b[1]) * 0.5]) > (limit + half).powi(2) {
+                    continue;
+                }
+                self.consider(p, i, &mut best);
             }
         }
         let i = best.3;
@@ -182,6 +225,33 @@ impl RoutePath {
             lateral: best.2,
             heading: segment_heading(self.points[i], self.points[i + 1]),
         }
+    }
+
+    /// Keeps segment `i`'s nearest point to `p` in `best` (squared distance, arc length,
+    /// signed lateral offset, segment) if it is nearer.
+    fn consider(&self, p: [f32; 2], i: usize, best: &mut (f32, f32, f32, usize)) {
+        let (a, b) = (self.points[i], self.points[i + 1]);
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let len2 = dx * dx + dy * dy;
+        let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0);
+        let (cx, cy) = (a[0] + t * dx, a[1] + t * dy);
+        let d2 = (p[0] - cx).powi(2) + (p[1] - cy).powi(2);
+        if d2 < best.0 {
+            let cross = dx * (p[1] - a[1]) - dy * (p[0] - a[0]);
+            let lateral = d2.sqrt().copysign(cross);
+            *best = (d2, self.s[i] + t * len2.sqrt(), lateral, i);
+        }
+    }
+
+    /// Squared distance from `p` to segment `i`, computed as [`RoutePath::project`] does.
+    #[cfg(test)]
+    fn segment_distance(&self, p: [f32; 2], i: usize) -> f32 {
+        let (a, b) = (self.points[i], self.points[i + 1]);
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let len2 = dx * dx + dy * dy;
+        let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0);
+        let (cx, cy) = (a[0] + t * dx, a[1] + t * dy);
+        (p[0] - cx).powi(2) + (p[1] - cy).powi(2)
     }
 
     /// The centre-line point and heading at arc length `s` (clamped to the path).
@@ -375,6 +445,52 @@ mod tests {
         assert!((b.heading - core::f32::consts::FRAC_PI_2).abs() < 1e-6);
         assert!((p.heading_at(14.0) - core::f32::consts::FRAC_PI_2).abs() < 1e-6);
         assert!(p.heading_at(-5.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn projection_skipping_far_segments_matches_a_full_scan() {
+        // A winding path of uneven segments (a quarter circle, a kink, a long straight) and a
+        // grid of points around and far from it, ties included (points equidistant from two
+        // segments).
+        let mut pts: Vec<[f32; 2]> = (0..=12)
+            .map(|k| {
+                let a = k as f32 * core::f32::consts::FRAC_PI_2 / 12.0;
+                [10.0 * a.sin(), 10.0 - 10.0 * a.cos()]
+            })
+            .collect();
+        pts.extend([[12.0, 10.5], [12.5, 30.0], [-20.0, 31.0]]);
+        let path = RoutePath::new(&pts, 5.0, 20.0).unwrap();
+        let full = |p: [f32; 2]| {
+            let mut best = (f32::INFINITY, 0.0f32, 0.0f32, 0usize);
+            for i in 0..pts.len() - 1 {
+                let d2 = path.segment_distance(p, i);
+                if d2 < best.0 {
+                    let (a, b) = (pts[i], pts[i + 1]);
+                    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+                    let len2 = dx * dx + dy * dy;
+                    let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0);
+                    let cross = dx * (p[1] - a[1]) - dy * (p[0] - a[0]);
+                    best = (
+                        d2,
+                        path.s[i] + t * len2.sqrt(),
+                        d2.sqrt().copysign(cross),
+                        i,
+                    );
+                }
+            }
+            (
+                best.1,
+                best.2,
+                segment_heading(pts[best.3], pts[best.3 + 1]),
+            )
+        };
+        for x in -40..=40 {
+            for y in -30..=50 {
+                let p = [x as f32 * 0.75, y as f32 * 0.75];
+                let got = path.project(p);
+                assert_eq!((got.s, got.lateral, got.heading), full(p), "at {p:?}");
+            }
+        }
     }
 
     #[test]

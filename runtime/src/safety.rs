@@ -318,7 +318,8 @@ pub struct SafetyFilter {
     hyps: Box<[Body]>,
     /// How many of `hyps` this tick has.
     hyp_count: usize,
-    /// By object index in the frame: its first hypothesis and how many it has.
+    /// By object index in the frame: its first hypothesis and how many it has
+    /// ([`HYPS_UNKNOWN`]: not made yet this tick).
     obj_hyps: [(u16, u8); crate::wire::MAX_OBJECTS],
     /// The headings of the last [`HISTORY`] frames' objects, for their yaw rates.
     history: [Headings; HISTORY],
@@ -451,7 +452,9 @@ impl SafetyFilter {
                 self.plan(i, e, reports[i].steering, brake, Steering::Held(0.0));
             }
         }
-        self.route_hypotheses(objects, map, &ego_of[..n]);
+        self.hyp_count = 0;
+        let m = objects.len();
+        self.obj_hyps[..m].fill(HYPS_UNKNOWN);
         let mut done = 0u8;
         for &i in &order[..n] {
             let Some(ego) = ego_of[i] else {
@@ -497,7 +500,8 @@ impl SafetyFilter {
             } else {
                 cmd.accel
             };
-            let near = self.near_objects(ego, reach_accel, objects, frame.stamp_ns, &ego_of[..n]);
+            let at = (frame.stamp_ns, map);
+            let near = self.near_objects(ego, reach_accel, objects, at, &ego_of[..n]);
             let cavs = self.cavs_near(i, ego, reach_accel, &ego_of[..n]);
             if let Some(route) = stalled {
                 let wide = |_: &Body| CLEAR_MARGIN_M;
@@ -650,54 +654,53 @@ impl SafetyFilter {
         0.0
     }
 
-    /// Finds, for every vehicle of `objects` (not the commanded CAVs `cavs`) moving at least
-    /// [`ROUTE_MIN_SPEED_MPS`], the map's routes it is on (within [`ROUTE_MATCH_M`] of the centre
-    /// line, heading within [`ROUTE_MATCH_RAD`] of it; at most [`MAX_ROUTE_HYPS`]) and predicts it
-    /// along each at its speed, keeping its offset from the line.
+    /// This tick's route hypotheses of vehicle `o` (not a commanded CAV), made on first use: the
+    /// map's routes it is on (within [`ROUTE_MATCH_M`] of the centre line, heading within
+    /// [`ROUTE_MATCH_RAD`] of it; at most [`MAX_ROUTE_HYPS`]) if it moves at least
+    /// [`ROUTE_MIN_SPEED_MPS`], each predicted at its speed keeping its offset from the line.
+    /// Returns the first hypothesis and how many.
     fn route_hypotheses(
         &mut self,
-        objects: &[BevObject],
+        oi: usize,
+        o: &BevObject,
         map: &impl JunctionGeometry,
-        cavs: &[Option<&BevObject>],
-    ) {
-        self.hyp_count = 0;
+    ) -> (u16, u8) {
+        if self.obj_hyps[oi] != HYPS_UNKNOWN {
+            return self.obj_hyps[oi];
+        }
+        self.obj_hyps[oi] = (0, 0);
+        let v = o.speed();
+        if o.class == ObjectClass::Pedestrian as u8 || v < ROUTE_MIN_SPEED_MPS {
+            return (0, 0);
+        }
         let (steps, dt) = (self.steps, self.cfg.step_s);
         let mut line = [([0.0f32; 2], 0.0f32); MAX_STEPS];
-        for (oi, o) in objects.iter().enumerate() {
-            self.obj_hyps[oi] = (0, 0);
-            let v = o.speed();
-            if o.class == ObjectClass::Pedestrian as u8
-                || v < ROUTE_MIN_SPEED_MPS
-                || cavs.iter().flatten().any(|c| c.id == o.id)
+        let first = self.hyp_count;
+        for k in 0..map.route_count() {
+            if self.hyp_count - first >= MAX_ROUTE_HYPS || self.hyp_count >= MAX_HYPS {
+                break;
+            }
+            let Some(route) = map.route_by_index(k) else {
+                continue;
+            };
+            let p = route.project([o.x, o.y]);
+            if p.lateral.abs() > ROUTE_MATCH_M
+                || wrap_angle(o.heading - p.heading).abs() > ROUTE_MATCH_RAD
+                || p.s >= route.length()
             {
                 continue;
             }
-            let first = self.hyp_count;
-            for k in 0..map.route_count() {
-                if self.hyp_count - first >= MAX_ROUTE_HYPS || self.hyp_count >= MAX_HYPS {
-                    break;
-                }
-                let Some(route) = map.route_by_index(k) else {
-                    continue;
-                };
-                let p = route.project([o.x, o.y]);
-                if p.lateral.abs() > ROUTE_MATCH_M
-                    || wrap_angle(o.heading - p.heading).abs() > ROUTE_MATCH_RAD
-                    || p.s >= route.length()
-                {
-                    continue;
-                }
-                route.walk(p.s, v * dt, &mut line[..steps]);
-                let out = &mut self.hyps[self.hyp_count * steps..][..steps];
-                for (b, &(c, h)) in out.iter_mut().zip(&line[..steps]) {
-                    let (sin, cos) = h.sin_cos();
-                    let (x, y) = (c[0] - p.lateral * sin, c[1] + p.lateral * cos);
-                    *b = body(x, y, h, o.length, o.width, false);
-                }
-                self.hyp_count += 1;
+            route.walk(p.s, v * dt, &mut line[..steps]);
+            let out = &mut self.hyps[self.hyp_count * steps..][..steps];
+            for (b, &(c, h)) in out.iter_mut().zip(&line[..steps]) {
+                let (sin, cos) = h.sin_cos();
+                let (x, y) = (c[0] - p.lateral * sin, c[1] + p.lateral * cos);
+                *b = body(x, y, h, o.length, o.width, false);
             }
-            self.obj_hyps[oi] = (first as u16, (self.hyp_count - first) as u8);
+            self.hyp_count += 1;
         }
+        self.obj_hyps[oi] = (first as u16, (self.hyp_count - first) as u8);
+        self.obj_hyps[oi]
     }
 
     /// Keeps in `self.near` the bodies (at time 0) and predictions of the objects that could meet
@@ -709,7 +712,7 @@ impl SafetyFilter {
         ego: &BevObject,
         accel: f32,
         objects: &[BevObject],
-        stamp_ns: u64,
+        (stamp_ns, map): (u64, &impl JunctionGeometry),
         cavs: &[Option<&BevObject>],
     ) -> usize {
         let h = self.cfg.horizon_s;
@@ -731,7 +734,7 @@ impl SafetyFilter {
             }
             let ped = o.class == ObjectClass::Pedestrian as u8;
             let b = body(o.x, o.y, o.heading, o.length, o.width, ped);
-            let (first, count) = self.obj_hyps[oi];
+            let (first, count) = self.route_hypotheses(oi, o, map);
             if count > 0 {
                 for k in 0..count as u16 {
                     self.near[n] = Moving {
@@ -966,6 +969,9 @@ struct Moving {
     /// from `vel` and `yaw`.
     hyp: u16,
 }
+
+/// An object's route hypotheses not made yet this tick.
+const HYPS_UNKNOWN: (u16, u8) = (u16::MAX, u8::MAX);
 
 /// [`Moving::hyp`] of a road user predicted at constant speed and yaw rate.
 const NO_HYP: u16 = u16::MAX;
