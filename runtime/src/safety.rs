@@ -298,8 +298,11 @@ fn in_lane(ego: &BevObject, o: &BevObject) -> Option<f32> {
     (aligned && across.abs() < (ego.width + o.width) / 2.0 + FOLLOWER_LATERAL_M).then_some(along)
 }
 
-/// Clearing acts on CAVs slower than this, m/s.
-pub const CLEAR_BELOW_MPS: f32 = 1.0;
+/// Clearing acts on CAVs slower than this, m/s. 2 against 1 (a CAV crawling through the
+/// junction is cleared too): 0.6 / 2.0 / 4.4, 0.9 / 2.8 / 6.1, 0.8 / 2.0 / 3.8 % →
+/// 0.6 / 1.8 / 4.1, 0.9 / 2.5 / 5.8, 0.8 / 2.0 / 3.7 % at 1 / 2 / 3 CAVs (seeds 20001–, 30001–,
+/// 40001–41000), with fewer collisions and timeouts alike; 3 m/s was level with 2.
+pub const CLEAR_BELOW_MPS: f32 = 2.0;
 /// Clearing's command must keep this far from every other road user over the horizon, m.
 pub const CLEAR_MARGIN_M: f32 = 1.0;
 
