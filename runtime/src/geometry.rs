@@ -135,21 +135,19 @@ impl RoutePath {
             return Err(GeometryError::BadJunctionSpan);
         }
         let mut blocks = HVec::new();
-        for chunk in pts
-            .windows(2)
-            .collect::<HVec<_, MAX_PATH_POINTS>>()
-            .chunks(BLOCK)
-        {
+        let n = pts.len() - 1;
+        for start in (0..n).step_by(BLOCK) {
+            // The block's segments' end points.
+            let q = &pts[start..=(start + BLOCK).min(n)];
             let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
-            for q in chunk.iter().flat_map(|w| w.iter()) {
-                lo = [lo[0].min(q[0]), lo[1].min(q[1])];
-                hi = [hi[0].max(q[0]), hi[1].max(q[1])];
+            for v in q {
+                lo = [lo[0].min(v[0]), lo[1].min(v[1])];
+                hi = [hi[0].max(v[0]), hi[1].max(v[1])];
             }
             let c = [(lo[0] + hi[0]) * 0.5, (lo[1] + hi[1]) * 0.5];
-            let r = chunk
+            let r = q
                 .iter()
-                .flat_map(|w| w.iter())
-                .map(|q| (q[0] - c[0]).hypot(q[1] - c[1]))
+                .map(|v| (v[0] - c[0]).hypot(v[1] - c[1]))
                 .fold(0.0f32, f32::max);
             // At most 63 segments in blocks of BLOCK: within capacity.
             blocks
@@ -241,17 +239,6 @@ impl RoutePath {
             let lateral = d2.sqrt().copysign(cross);
             *best = (d2, self.s[i] + t * len2.sqrt(), lateral, i);
         }
-    }
-
-    /// Squared distance from `p` to segment `i`, computed as [`RoutePath::project`] does.
-    #[cfg(test)]
-    fn segment_distance(&self, p: [f32; 2], i: usize) -> f32 {
-        let (a, b) = (self.points[i], self.points[i + 1]);
-        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-        let len2 = dx * dx + dy * dy;
-        let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0);
-        let (cx, cy) = (a[0] + t * dx, a[1] + t * dy);
-        (p[0] - cx).powi(2) + (p[1] - cy).powi(2)
     }
 
     /// The centre-line point and heading at arc length `s` (clamped to the path).
@@ -460,23 +447,11 @@ mod tests {
             .collect();
         pts.extend([[12.0, 10.5], [12.5, 30.0], [-20.0, 31.0]]);
         let path = RoutePath::new(&pts, 5.0, 20.0).unwrap();
+        // Every segment considered in order, none skipped.
         let full = |p: [f32; 2]| {
             let mut best = (f32::INFINITY, 0.0f32, 0.0f32, 0usize);
             for i in 0..pts.len() - 1 {
-                let d2 = path.segment_distance(p, i);
-                if d2 < best.0 {
-                    let (a, b) = (pts[i], pts[i + 1]);
-                    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-                    let len2 = dx * dx + dy * dy;
-                    let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0);
-                    let cross = dx * (p[1] - a[1]) - dy * (p[0] - a[0]);
-                    best = (
-                        d2,
-                        path.s[i] + t * len2.sqrt(),
-                        d2.sqrt().copysign(cross),
-                        i,
-                    );
-                }
+                path.consider(p, i, &mut best);
             }
             (
                 best.1,

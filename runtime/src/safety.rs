@@ -431,12 +431,14 @@ impl SafetyFilter {
         // Each commanded CAV's BEV object, and the order they are checked in: first the one
         // furthest along its route past the junction entry (ties: the lower index).
         let mut ego_of: [Option<&BevObject>; MAX_CAVS] = [None; MAX_CAVS];
+        let mut route_of: [Option<&RoutePath>; MAX_CAVS] = [None; MAX_CAVS];
         let mut progress = [f32::NEG_INFINITY; MAX_CAVS];
         let mut order = [0usize; MAX_CAVS];
         for i in 0..n {
             let r = &reports[i];
             ego_of[i] = objects.iter().find(|o| o.id == r.object_id);
-            if let (Some(e), Some(route)) = (ego_of[i], map.route(r.route_entry, r.route_exit)) {
+            route_of[i] = map.route(r.route_entry, r.route_exit);
+            if let (Some(e), Some(route)) = (ego_of[i], route_of[i]) {
                 progress[i] = route.project([e.x, e.y]).s - route.s_entry();
             }
             order[i] = i;
@@ -464,21 +466,20 @@ impl SafetyFilter {
                 continue;
             };
             let (cmd, report) = (&mut out.commands[i], &reports[i]);
+            let wheel = report.steering;
+            let route = route_of[i];
             let mut steering = Steering::Held(cmd.steer_rate);
-            if let Some(route) = map.route(report.route_entry, report.route_exit) {
-                if self.keep_lane(ego, report.steering, route, cmd) {
+            if let Some(route) = route {
+                if self.keep_lane(ego, wheel, route, cmd) {
                     steering = Steering::Track(route);
-                    let pose = (ego.x, ego.y, ego.heading, ego.speed());
-                    cmd.steer_rate = self.tracking_rate(pose, report.steering, route);
+                    cmd.steer_rate = self.pursue(ego, wheel, route);
                     cmd.flags |= flags::SAFETY_OVERRIDE;
                     outcome.lane_corrections += 1;
                 }
             }
             let held = self.hold_headway(ego, objects, cmd);
-            let wheel = report.steering;
             // Clearing: a CAV standing in the junction that the policy leaves there.
             let clear = self.cfg.clear_accel_mps2;
-            let route = map.route(report.route_entry, report.route_exit);
             let standing = ego.speed() < CLEAR_BELOW_MPS;
             let since = match self.standing[i] {
                 (id, t) if standing && id == report.cav_id && t <= frame.stamp_ns => t,
@@ -495,14 +496,11 @@ impl SafetyFilter {
                     && stood_s >= self.cfg.clear_after_s
                     && progress[i] > 0.0
                     && progress[i] < r.s_exit() - r.s_entry()
-                    && ego.speed() < CLEAR_BELOW_MPS
+                    && standing
                     && cmd.accel < clear
             });
-            let reach_accel = if stalled.is_some() {
-                cmd.accel.max(clear)
-            } else {
-                cmd.accel
-            };
+            // Stalled, the command is below `clear`: the reach of both is clear's.
+            let reach_accel = if stalled.is_some() { clear } else { cmd.accel };
             let at = (frame.stamp_ns, map);
             let near = self.near_objects(ego, reach_accel, objects, at, &ego_of[..n]);
             let cavs = self.cavs_near(i, ego, reach_accel, &ego_of[..n]);
@@ -517,8 +515,7 @@ impl SafetyFilter {
                     wide,
                 ) {
                     cmd.accel = clear;
-                    let pose = (ego.x, ego.y, ego.heading, ego.speed());
-                    cmd.steer_rate = self.tracking_rate(pose, wheel, route);
+                    cmd.steer_rate = self.pursue(ego, wheel, route);
                     cmd.flags |= flags::SAFETY_OVERRIDE;
                     steering = Steering::Track(route);
                     outcome.clearings += 1;
@@ -849,6 +846,11 @@ impl SafetyFilter {
         };
         let planned = stray(Steering::Held(cmd.steer_rate));
         planned > self.cfg.lane_limit_m && stray(Steering::Track(route)) < planned
+    }
+
+    /// [`SafetyFilter::tracking_rate`] from `ego`'s BEV pose and speed.
+    fn pursue(&self, ego: &BevObject, wheel: f32, route: &RoutePath) -> f32 {
+        self.tracking_rate((ego.x, ego.y, ego.heading, ego.speed()), wheel, route)
     }
 
     /// The steering rate that turns the wheels from `wheel`, within [`LANE_STEER_TIME_S`], to the
