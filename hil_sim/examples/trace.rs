@@ -1,8 +1,9 @@
 //! Traces one episode of the runtime in-process, tick by tick for one CAV (CAV 0 unless `cav=K`): its pose, speed and
 //! progress, the policy's command without the safety filter (`raw`), the policy's acceleration
 //! on the same frame with every road user but the CAVs removed (`alone`), the command sent
-//! (filter on) and whether the filter replaced it; for a replaced command, the road users within
-//! 30 m as the RSU perceived them.
+//! (filter on), whether the filter replaced it (`OVERRIDE`) and whether it left a conflict alone
+//! that braking could not avoid either (`UNAVOIDABLE`, counted over all CAVs since the last
+//! printed tick); for either, the road users within 30 m as the RSU perceived them.
 //!
 //! `cargo run --release -p hil_sim --example trace -- WEIGHTS_DIR SEED [MAP] [CAVS] [EVERY] [empty] [cav=K]`
 //!
@@ -13,9 +14,11 @@ use hil_sim::config::SimConfig;
 use hil_sim::controllers::{CavInput, Controller, Placement, Sensing};
 use hil_sim::episode::{self, Setup};
 use hil_sim::map::{self, Map};
-use hil_sim::sil::InProcess;
+use hil_sim::sil::{FilterStats, InProcess};
 use hil_sim::world::MovementInfo;
 use runtime::wire::{flags, BevFrame, CavCommand, CommandFrame};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
 
 /// The runtime three times over on each frame: filter on (drives the CAVs), filter off, and
 /// filter off on the CAVs alone.
@@ -30,6 +33,9 @@ struct Traced {
     named: bool,
     /// The traced CAV's index.
     cav: usize,
+    /// What the filter-on core did, and its unavoidable count at the last printed tick.
+    stats: Arc<FilterStats>,
+    unavoidable: u64,
 }
 
 impl Controller for Traced {
@@ -96,9 +102,13 @@ impl Controller for Traced {
             let raw = find(self.off.answer()).map_or([f32::NAN; 2], |m| [m.accel, m.steer_rate]);
             let alone = find(self.alone.answer()).map_or(f32::NAN, |m| m.accel);
             let replaced = sent.flags & flags::SAFETY_OVERRIDE != 0;
+            // Summed over the CAVs: exact for one CAV, a hint for more.
+            let unavoidable = self.stats.unavoidable.load(Ordering::Relaxed);
+            let left_alone = unavoidable > self.unavoidable;
+            self.unavoidable = unavoidable;
             println!(
                 "t={t:6.1} pos=({:6.1},{:6.1}) v={:4.1} s={:6.1} raw=({:5.2},{:5.2}) alone={alone:5.2} \
-                 sent=({:5.2},{:5.2}){}",
+                 sent=({:5.2},{:5.2}){}{}",
                 c.k.pos[0],
                 c.k.pos[1],
                 c.k.speed,
@@ -107,9 +117,10 @@ impl Controller for Traced {
                 raw[1],
                 sent.accel,
                 sent.steer_rate,
-                if replaced { " OVERRIDE" } else { "" }
+                if replaced { " OVERRIDE" } else { "" },
+                if left_alone { " UNAVOIDABLE" } else { "" }
             );
-            if replaced {
+            if replaced || left_alone {
                 for b in self.frame.objects() {
                     let d = (f64::from(b.x) - c.k.pos[0]).hypot(f64::from(b.y) - c.k.pos[1]);
                     if d < 30.0 && b.id != c.id {
@@ -148,8 +159,9 @@ fn main() -> anyhow::Result<()> {
     let m = map::load(a.get(3).map_or("cross4", |s| s.as_str()))?;
     let cavs: usize = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(1);
     let every: u64 = a.get(5).and_then(|s| s.parse().ok()).unwrap_or(10).max(1);
+    let stats = Arc::new(FilterStats::default());
     let mut ctl = Traced {
-        on: InProcess::load(&m, dir, true)?,
+        on: InProcess::load(&m, dir, true)?.with_stats(stats.clone()),
         off: InProcess::load(&m, dir, false)?,
         alone: InProcess::load(&m, dir, false)?,
         frame: BevFrame::EMPTY,
@@ -158,6 +170,8 @@ fn main() -> anyhow::Result<()> {
         every,
         named: false,
         cav,
+        stats,
+        unavoidable: 0,
     };
     let cfg = SimConfig::default().with_traffic_scaled(if empty { 0.0 } else { 1.0 });
     let setup = Setup::new(m.clone(), cfg);

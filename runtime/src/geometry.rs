@@ -98,6 +98,8 @@ pub struct RoutePath {
     blocks: HVec<([f32; 2], f32), { MAX_PATH_POINTS / BLOCK + 1 }>,
     s_entry: f32,
     s_exit: f32,
+    /// The largest curvature inside the junction, 1/m (see [`RoutePath::max_curvature`]).
+    kmax: f32,
 }
 
 impl RoutePath {
@@ -154,13 +156,34 @@ impl RoutePath {
                 .push((c, r))
                 .map_err(|_| GeometryError::OverCapacity)?;
         }
-        Ok(RoutePath {
+        let mut path = RoutePath {
             points: pts,
             s,
             blocks,
             s_entry,
             s_exit,
-        })
+            kmax: 0.0,
+        };
+        // At each vertex inside the junction part: the heading change over the arc between the
+        // midpoints of its two segments.
+        for i in 1..path.points.len() - 1 {
+            if path.s[i] < s_entry || path.s[i] > s_exit {
+                continue;
+            }
+            let (a, b, c) = (path.points[i - 1], path.points[i], path.points[i + 1]);
+            let turn = wrap_angle(segment_heading(b, c) - segment_heading(a, b)).abs();
+            let arc = 0.5 * (path.s[i + 1] - path.s[i - 1]);
+            path.kmax = path.kmax.max(turn / arc);
+        }
+        Ok(path)
+    }
+
+    /// The largest curvature of the centre line between the junction entry and exit, 1/m: at
+    /// each vertex there, its heading change over the arc between its segments' midpoints (so
+    /// it does not grow with the spacing of the points). A driver takes the turn at about
+    /// `√(a_lat / κ)`.
+    pub fn max_curvature(&self) -> f32 {
+        self.kmax
     }
 
     /// The centre-line points.
@@ -418,6 +441,44 @@ mod tests {
 
     fn l_path() -> RoutePath {
         RoutePath::new(&[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]], 5.0, 15.0).unwrap()
+    }
+
+    #[test]
+    fn max_curvature_is_the_sharpest_turn_inside_the_junction() {
+        // A quarter circle of radius 10 m (points 3° apart) between two straights: κ = 0.1 /m,
+        // within what the chords change.
+        let mut pts = vec![[-20.0f32, -10.0]];
+        for k in 0..=30 {
+            let a = (3.0 * k as f32).to_radians();
+            pts.push([10.0 * a.sin(), -10.0 * a.cos()]);
+        }
+        pts.push([10.0, 20.0]);
+        let arc = core::f32::consts::FRAC_PI_2 * 10.0;
+        let turn = RoutePath::new(&pts, 20.0, 20.0 + arc).unwrap();
+        assert!(
+            (turn.max_curvature() - 0.1).abs() < 0.01,
+            "{}",
+            turn.max_curvature()
+        );
+        // The same arc with every other point: the same curvature.
+        let sparse: Vec<[f32; 2]> = (0..pts.len())
+            .filter(|&i| i == 0 || i % 2 == 1 || i == pts.len() - 1)
+            .map(|i| pts[i])
+            .collect();
+        let coarse = RoutePath::new(&sparse, 20.0, 20.0 + arc).unwrap();
+        assert!(
+            (coarse.max_curvature() - 0.1).abs() < 0.01,
+            "{}",
+            coarse.max_curvature()
+        );
+        // The corner of the L, inside its junction part: 90° over the 10 m between midpoints.
+        let l = l_path();
+        assert!((l.max_curvature() - core::f32::consts::FRAC_PI_2 / 10.0).abs() < 1e-5);
+        // Straight through, or the corner outside the junction part: none.
+        let straight = RoutePath::new(&[[0.0, 0.0], [30.0, 0.0]], 5.0, 25.0).unwrap();
+        assert_eq!(straight.max_curvature(), 0.0);
+        let before = RoutePath::new(&[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]], 12.0, 19.0).unwrap();
+        assert_eq!(before.max_curvature(), 0.0);
     }
 
     #[test]
