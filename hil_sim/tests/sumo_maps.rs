@@ -270,6 +270,43 @@ fn junctions_of_other_towns_load() {
     }
 }
 
+/// The safety filter leaves a turning route out of a vehicle's hypotheses when the vehicle is
+/// faster than the turn's speed on the runtime's curvature
+/// ([`runtime::safety::TURN_LAT_ACCEL_MPS2`]). The plant's drivers must take every turn of
+/// every map slower than that, or the filter would not predict a car that is turning.
+#[test]
+fn the_filters_turn_speeds_are_above_the_plants_drivers_on_every_map() {
+    let mut maps = vec![map::load("cross4").unwrap(), map::load("skew").unwrap()];
+    for (file, id) in [
+        ("Town03.net.xml", "730"),
+        ("Town05.net.xml", "396"),
+        ("Town07.net.xml", "169"),
+    ] {
+        if let Some(path) = carla(file) {
+            maps.push(sumo::load_junction(&path, id).unwrap());
+        }
+    }
+    for m in &maps {
+        let info = hil_sim::world::movement_info(m);
+        let routes = m.route_map().unwrap();
+        for (mv, facts) in m.movements.iter().zip(&info) {
+            let k = routes.route(mv.entry, mv.exit).unwrap().max_curvature();
+            if k == 0.0 {
+                continue;
+            }
+            let filter = f64::from((runtime::safety::TURN_LAT_ACCEL_MPS2 / k).sqrt());
+            assert!(
+                filter >= facts.curve_speed + 0.4,
+                "{} {} -> {}: the filter's turn speed {filter:.2} m/s, the drivers' {:.2}",
+                m.name,
+                mv.entry,
+                mv.exit,
+                facts.curve_speed
+            );
+        }
+    }
+}
+
 #[test]
 fn the_same_junction_has_the_same_id_wherever_the_file_is() {
     let Some(path) = carla("Town03.net.xml") else {

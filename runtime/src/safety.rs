@@ -52,13 +52,13 @@
 //!   20001–, 30001–, 40001–41000); also predicting those vehicles at constant yaw rate was worse
 //!   (31 and 219). A turning route is left out for a vehicle too fast to take it: faster than
 //!   it could brake at [`TURN_DECEL_MPS2`] by the junction entry to the turn's speed
-//!   `√(`[`TURN_LAT_ACCEL_MPS2`]` / κ_max)` (the plant's drivers' own rule and `rule-bev`'s
-//!   reading of intent). Why: a car at 9–12 m/s on the main road, predicted also turning left
-//!   at that speed, swept the place a braking CAV would stop in, so braking "could not avoid"
-//!   the conflict and the CAV was left to drive into the car going straight on (2 of 3
-//!   collisions at 1 CAV, seeds 1–1000). Failures at 1 / 2 / 3 CAVs went from 0.6 / 1.8 / 4.1,
-//!   0.9 / 2.5 / 5.8, 0.8 / 2.0 / 3.7 % to 0.5 / 1.3 / 3.9, 0.9 / 2.2 / 5.5, 0.6 / 1.6 / 3.5 %
-//!   (seeds 20001–, 30001–, 40001–41000: 222 → 200 of 9,000);
+//!   `√(`[`TURN_LAT_ACCEL_MPS2`]` / κ_max)` (`rule-bev` reads intent the same way). Why: a car
+//!   at 9–12 m/s on the main road, predicted also turning left at that speed, swept the place
+//!   a braking CAV would stop in, so braking "could not avoid" the conflict and the CAV was left
+//!   to drive into the car going straight on (2 of 3 collisions at 1 CAV, seeds 1–1000).
+//!   Failures at 1 / 2 / 3 CAVs went from 0.6 / 1.8 / 4.1, 0.9 / 2.5 / 5.8, 0.8 / 2.0 / 3.7 %
+//!   to 0.6 / 1.3 / 3.7, 0.9 / 2.2 / 5.3, 0.6 / 1.7 / 3.5 % (seeds 20001–, 30001–,
+//!   40001–41000: 222 → 198 of 9,000);
 //! - every other BEV road user keeps its perceived speed and its yaw rate: the change of its
 //!   heading over the last [`YAW_BASELINE_S`] of frames the filter has seen (none for
 //!   pedestrians and below [`YAW_MIN_SPEED_MPS`]; at most [`MAX_YAW_RATE`], and the turn ends
@@ -947,9 +947,11 @@ pub const ROUTE_MATCH_M: f32 = 1.2;
 pub const ROUTE_MATCH_RAD: f32 = 0.6;
 /// Most route hypotheses per vehicle.
 pub const MAX_ROUTE_HYPS: usize = 3;
-/// Lateral acceleration a driver takes a turn at, m/s²: a turning route's speed is
-/// `√(this / κ_max)` ([`RoutePath::max_curvature`]).
-pub const TURN_LAT_ACCEL_MPS2: f32 = 3.0;
+/// Lateral acceleration a driver takes a turn at, at most, m/s²: a turning route's speed is
+/// `√(this / κ_max)` ([`RoutePath::max_curvature`]). The plant's drivers take 3; 4 leaves every
+/// turn of every map at least 0.4 m/s above theirs (hil_sim's `sumo_maps` test checks it), and
+/// failed as often as 3 (198 against 200 of 9,000, seeds 20001–, 30001–, 40001–41000).
+pub const TURN_LAT_ACCEL_MPS2: f32 = 4.0;
 /// Deceleration a driver still brakes at to a turn's speed before the junction entry, m/s².
 pub const TURN_DECEL_MPS2: f32 = 3.0;
 /// Slack of the turn-speed test on the squared speed, m²/s².
@@ -1560,7 +1562,7 @@ mod tests {
     #[test]
     fn a_car_too_fast_to_take_a_turn_is_not_predicted_on_it() {
         // A lane north along x = 20 that only turns right, radius 5 m, onto y = −10: its turn
-        // speed is √(3 m/s² × 5 m) ≈ 3.9 m/s.
+        // speed is √(4 m/s² × 5 m) ≈ 4.5 m/s.
         let mut pts = vec![[20.0f32, -100.0]];
         for k in 0..=6 {
             let a = (15.0 * k as f32).to_radians();
@@ -1577,17 +1579,17 @@ mod tests {
         let fast = car(2, 20.0, -25.0, core::f32::consts::FRAC_PI_2, 12.0);
         let (f, mut out) = scene(0.0, &[fast]);
         assert_eq!(filter().apply(&f, &m, &mut out).overrides, 1);
-        // Its hypotheses: none at 12 m/s; at 3.5 m/s, by the turn, the turn.
+        // Its hypotheses: none at 12 m/s; at 4.5 m/s, by the turn, the turn; at 6 m/s there,
+        // none.
         let hypotheses = |o: BevObject| {
             let mut f = filter();
             f.obj_hyps.fill(HYPS_UNKNOWN);
             f.route_hypotheses(0, &o, &m).1
         };
         assert_eq!(hypotheses(fast), 0);
-        assert_eq!(
-            hypotheses(car(2, 20.0, -17.0, core::f32::consts::FRAC_PI_2, 3.5)),
-            1
-        );
+        let north = core::f32::consts::FRAC_PI_2;
+        assert_eq!(hypotheses(car(2, 20.0, -17.0, north, 4.5)), 1);
+        assert_eq!(hypotheses(car(2, 20.0, -17.0, north, 6.0)), 0);
     }
 
     #[test]
