@@ -2,8 +2,9 @@
 //! movements, speeds, whether the other party drove without yielding and how long the CAV's own
 //! sensors had seen it, and the parties' last 3 s; or where a timed-out CAV stood.
 //!
-//! `cargo run --release -p hil_sim --example failures -- CONTROLLER EPISODES [MAP] [CAVS] [empty]`
-//! (`empty`: no background traffic or pedestrians, as the online curriculum's first stage).
+//! `cargo run --release -p hil_sim --example failures -- CONTROLLER EPISODES [MAP] [CAVS] [empty] [from=S]`
+//! (`empty`: no background traffic or pedestrians, as the online curriculum's first stage;
+//! seeds `S..S+EPISODES`, from 1 unless `from=S`: analyse on seeds other than Table I's).
 //!
 //! CONTROLLER is `rule`, `rule-bev`, `aim`, or `policy:DIR` (the runtime in-process on the weight
 //! files in DIR, safety filter on) or `policy-raw:DIR` (filter off).
@@ -14,7 +15,17 @@ use hil_sim::record::AgentKind;
 use hil_sim::{controllers, map};
 
 fn main() {
-    let args: Vec<String> = std::env::args().collect();
+    let all: Vec<String> = std::env::args().collect();
+    let from: u64 = all
+        .iter()
+        .find_map(|s| s.strip_prefix("from="))
+        .map_or(1, |s| {
+            s.parse().unwrap_or_else(|_| panic!("from={s}: not a seed"))
+        });
+    let args: Vec<String> = all
+        .into_iter()
+        .filter(|s| !s.starts_with("from="))
+        .collect();
     let name = args.get(1).map(String::as_str).unwrap_or("rule");
     let n: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(100);
     let map_name = args.get(3).map(String::as_str).unwrap_or("cross4");
@@ -30,7 +41,7 @@ fn main() {
         ),
         _ => controllers::by_name(name).unwrap_or_else(|| panic!("no controller {name}")),
     };
-    for seed in 1..=n {
+    for seed in from..from + n {
         let mut state = String::new();
         let (r, rec) = episode::run_inspect(&setup, ctl.as_mut(), cavs, seed, true, |w| {
             // Who is near the junction at the end, and why the human drivers there wait.

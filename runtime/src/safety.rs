@@ -83,9 +83,16 @@
 //! left alone as unavoidable).
 //!
 //! If the command's prediction has a conflict and the braking plan (deceleration
-//! [`SafetyConfig::brake_mps2`], steering held) has none, the command becomes that braking plan.
-//! If braking cannot avoid it either, the command is left alone and counted as unavoidable
-//! (braking would not help, and the policy may be steering or accelerating out of it). Fallback
+//! [`SafetyConfig::brake_mps2`], steering held) has none, or meets its first conflict at a later
+//! prediction step, the command becomes that braking plan. If braking meets a conflict as soon,
+//! the command is left alone and counted as unavoidable (braking would not help, and the policy
+//! may be steering or accelerating out of it). Why "later" too: when braking could not avoid
+//! every conflict the command was left alone (the first version), and CAVs crept on at
+//! 0.5–1.5 m/s into cars turning across them; braking to put the contact off cut collisions at
+//! 1 / 2 / 3 CAVs from 92 to 57 of 9,000 episodes and from 68 to 45 of 6,000 (seeds 20001–,
+//! 30001–, 40001– and 50001–, 60001–61000), for more timeouts (106 → 146, 80 → 104): the
+//! failure rate stayed level (198 → 203, 148 → 149), the share of collisions in it fell from 46
+//! to 29 %. Fallback
 //! commands are checked too: the fallback's gentle braking may not be enough, and then the harder
 //! brake replaces it. Road users that cannot reach the CAV within the horizon at their speeds are
 //! skipped before any prediction, and so are vehicles following the CAV in its lane (behind its
@@ -514,14 +521,17 @@ impl SafetyFilter {
             let cavs = self.cavs_near(i, ego, reach_accel, &ego_of[..n]);
             if let Some(route) = stalled {
                 let wide = |_: &Body| CLEAR_MARGIN_M;
-                if !self.meets(
-                    ego,
-                    wheel,
-                    clear,
-                    Steering::Track(route),
-                    (near, cavs),
-                    wide,
-                ) {
+                if self
+                    .meets(
+                        ego,
+                        wheel,
+                        clear,
+                        Steering::Track(route),
+                        (near, cavs),
+                        wide,
+                    )
+                    .is_none()
+                {
                     cmd.accel = clear;
                     cmd.steer_rate = self.pursue(ego, wheel, route);
                     cmd.flags |= flags::SAFETY_OVERRIDE;
@@ -530,12 +540,17 @@ impl SafetyFilter {
                 }
             }
             let mut braked = false;
-            if self.conflict(ego, wheel, cmd.accel, steering, near, cavs) {
-                // A CAV checked before this one planned on it braking: it brakes even where
-                // braking cannot avoid every conflict.
+            if let Some(at) = self.conflict(ego, wheel, cmd.accel, steering, near, cavs) {
+                // Braking wins if it puts the first conflict off (or avoids it). A CAV checked
+                // before this one planned on it braking: it brakes even where braking meets a
+                // conflict as soon.
                 let first = cavs & done;
-                let unavoidable = self.conflict(ego, wheel, brake, Steering::Held(0.0), near, cavs)
-                    && (first == 0 || !self.conflict(ego, wheel, cmd.accel, steering, 0, first));
+                let braking = self.conflict(ego, wheel, brake, Steering::Held(0.0), near, cavs);
+                let unavoidable = braking.is_some_and(|b| b <= at)
+                    && (first == 0
+                        || self
+                            .conflict(ego, wheel, cmd.accel, steering, 0, first)
+                            .is_none());
                 if unavoidable {
                     outcome.unavoidable += 1;
                 } else {
@@ -800,7 +815,7 @@ impl SafetyFilter {
         steering: Steering<'_>,
         near: usize,
         cavs: u8,
-    ) -> bool {
+    ) -> Option<usize> {
         let now = body(ego.x, ego.y, ego.heading, ego.length, ego.width, false);
         let margin = |b: &Body| {
             if !overlap(&now, b, self.cfg.margin_m) {
@@ -814,8 +829,9 @@ impl SafetyFilter {
         self.meets(ego, wheel, accel, steering, (near, cavs), margin)
     }
 
-    /// Whether `ego` under `accel` and `steering` comes closer to one of the `near` kept objects
-    /// or the plans of the CAVs in the bit mask `cavs` than `margin` of its body now.
+    /// The first prediction step at which `ego` under `accel` and `steering` comes closer to
+    /// one of the `near` kept objects or the plans of the CAVs in the bit mask `cavs` than
+    /// `margin` of its body now, if any.
     fn meets(
         &self,
         ego: &BevObject,
@@ -824,9 +840,9 @@ impl SafetyFilter {
         steering: Steering<'_>,
         (near, cavs): (usize, u8),
         margin: impl Fn(&Body) -> f32,
-    ) -> bool {
+    ) -> Option<usize> {
         if near == 0 && cavs == 0 {
-            return false;
+            return None;
         }
         let mut near_margin = [0.0f32; MAX_NEAR];
         for (m, n) in self.near[..near].iter().zip(near_margin.iter_mut()) {
@@ -840,7 +856,7 @@ impl SafetyFilter {
         }
         self.rollout(ego, wheel, accel, steering, self.steps)
             .enumerate()
-            .any(|(k, (t, me))| {
+            .position(|(k, (t, me))| {
                 self.near[..near]
                     .iter()
                     .zip(&near_margin)
@@ -1686,8 +1702,8 @@ mod tests {
     #[test]
     fn a_conflict_braking_cannot_avoid_is_counted_and_left_alone() {
         // A car already 3 m ahead, standing across the lane: no braking from 10 m/s stops in
-        // time. (Across, so the headway, which would brake for a car standing in the lane, is
-        // not involved.)
+        // time, nor puts the contact off by a prediction step. (Across, so the headway, which
+        // would brake for a car standing in the lane, is not involved.)
         let standing = car(2, 7.0, 0.0, core::f32::consts::FRAC_PI_2, 0.0);
         let (f, mut out) = scene(0.0, &[standing]);
         let before = out;
@@ -1702,6 +1718,18 @@ mod tests {
             }
         );
         assert_eq!(out, before);
+    }
+
+    #[test]
+    fn braking_that_puts_a_conflict_off_is_taken_though_it_does_not_avoid_it() {
+        // A car coming head-on in the CAV's lane, 30 m ahead, both at 10 m/s: at constant speed
+        // they meet within 1.3 s, braking within 1.7 s. Braking buys the time.
+        let oncoming = car(2, 30.0, 0.0, core::f32::consts::PI, 10.0);
+        let (f, mut out) = scene(0.0, &[oncoming]);
+        let o = filter().apply(&f, &map(), &mut out);
+        assert_eq!((o.overrides, o.unavoidable), (1, 0));
+        assert_eq!(out.commands[0].accel, -SafetyConfig::default().brake_mps2);
+        assert_ne!(out.commands[0].flags & flags::SAFETY_OVERRIDE, 0);
     }
 
     #[test]
