@@ -2,8 +2,8 @@
 //! progress, the policy's command without the safety filter (`raw`), the policy's acceleration
 //! on the same frame with every road user but the CAVs removed (`alone`), the command sent
 //! (filter on), whether the filter replaced it (`OVERRIDE`) and whether it left a conflict alone
-//! that braking could not avoid either (`UNAVOIDABLE`, counted over all CAVs since the last
-//! printed tick); for either, the road users within 30 m as the RSU perceived them.
+//! that braking could neither avoid nor put off (`UNAVOIDABLE`, counted over all CAVs since the
+//! last printed tick); for either, the road users within 30 m as the RSU perceived them.
 //!
 //! `cargo run --release -p hil_sim --example trace -- WEIGHTS_DIR SEED [MAP] [CAVS] [EVERY] [empty] [cav=K]`
 //!

@@ -59,8 +59,8 @@ pub struct InProcess {
 
 /// What the safety filter did over a run, summed over every [`InProcess`] sharing it (threads
 /// included): CAV commands the core answered, replaced by braking, whose steering the lane guard
-/// replaced, raised to clear the junction, and left alone with a conflict braking could not
-/// avoid.
+/// replaced, raised to clear the junction, and left alone with a conflict braking could
+/// neither avoid nor put off.
 #[derive(Debug, Default)]
 pub struct FilterStats {
     /// CAV commands answered.
@@ -71,7 +71,7 @@ pub struct FilterStats {
     pub lane_corrections: AtomicU64,
     /// Commands raised to clear the junction.
     pub clearings: AtomicU64,
-    /// Commands with a conflict braking could not avoid.
+    /// Commands left alone with a conflict that braking could neither avoid nor put off.
     pub unavoidable: AtomicU64,
 }
 

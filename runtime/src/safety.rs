@@ -175,7 +175,7 @@ impl Default for SafetyConfig {
 pub struct SafetyOutcome {
     /// Commands replaced by braking (the conflict check's, or the headway's).
     pub overrides: u8,
-    /// Commands with a conflict braking could not avoid.
+    /// Commands left alone with a conflict that braking could neither avoid nor put off.
     pub unavoidable: u8,
     /// Commands whose steering rate the lane guard replaced.
     pub lane_corrections: u8,
