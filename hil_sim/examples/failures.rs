@@ -1,6 +1,8 @@
 //! Prints every failed episode of a controller with what happened: the collision's parties, their
 //! movements, speeds, whether the other party drove without yielding and how long the CAV's own
-//! sensors had seen it, and the parties' last 3 s; or where a timed-out CAV stood.
+//! sensors had seen it, and the parties' last 3 s; or where a timed-out CAV stood, and what held
+//! it (a human driver ahead yielding at the stop line, the junction, other), with a count of
+//! the timeouts by that at the end.
 //!
 //! `cargo run --release -p hil_sim --example failures -- CONTROLLER EPISODES [MAP] [CAVS] [empty] [from=S]`
 //! (`empty`: no background traffic or pedestrians, as the online curriculum's first stage;
@@ -41,9 +43,13 @@ fn main() {
         ),
         _ => controllers::by_name(name).unwrap_or_else(|| panic!("no controller {name}")),
     };
+    // Timeouts by what holds the CAVs at the end (see `hold`).
+    let mut kinds = std::collections::BTreeMap::<&str, u32>::new();
     for seed in from..from + n {
         let mut state = String::new();
+        let mut held = "other";
         let (r, rec) = episode::run_inspect(&setup, ctl.as_mut(), cavs, seed, true, |w| {
+            held = hold(w);
             // Who is near the junction at the end, and why the human drivers there wait.
             for (i, v) in w.vehicles.iter().enumerate() {
                 let m = &w.map.movements[v.movement];
@@ -166,8 +172,46 @@ fn main() {
             }
         }
         if r.outcome == Outcome::Timeout {
-            print!("{state}");
+            *kinds.entry(held).or_default() += 1;
+            print!(" [{held}]{state}");
         }
         println!();
+    }
+    println!("timeouts by what holds the CAVs at the end: {kinds:?}");
+}
+
+/// What holds a timed-out episode's CAVs at its end: `queue behind a yielding driver` if one of
+/// them stands behind a human driver in its lane who waits at the stop line to yield (the
+/// main road's stream leaves no gap), else `standing in the junction` if one stands past its
+/// entry, else `other` (CAVs still moving, or held by something else).
+fn hold(w: &hil_sim::world::World) -> &'static str {
+    let standing_cavs = w
+        .vehicles
+        .iter()
+        .filter(|v| v.kind == AgentKind::Cav && v.k.speed < 0.5);
+    let mut in_junction = false;
+    for cav in standing_cavs {
+        let mc = &w.map.movements[cav.movement];
+        let to_entry = mc.s_entry - cav.s;
+        if to_entry < 0.0 && cav.s < mc.s_exit {
+            in_junction = true;
+            continue;
+        }
+        let yielding_ahead = w.vehicles.iter().enumerate().any(|(i, v)| {
+            let m = &w.map.movements[v.movement];
+            v.kind != AgentKind::Cav
+                && m.in_lane == mc.in_lane
+                && m.s_entry - v.s < to_entry
+                && v.k.speed < 0.5
+                && w.wait_reasons(i).is_some_and(|(yields, _, _)| yields)
+        });
+        if yielding_ahead {
+            return "queue behind a yielding driver";
+        }
+    }
+    if in_junction {
+        "standing in the junction"
+    } else {
+        "other"
     }
 }
