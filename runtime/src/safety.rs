@@ -25,9 +25,16 @@
 //!    and 0.9 / 2.1 / 4.2 % (seeds 20001–, 30001–, 40001–41000): 38 fewer timeouts and 1 more
 //!    collision over the 9,000 episodes. With the conflict check's 0.3 m instead of 1 m it
 //!    cleared more often, for 8 more collisions and as many fewer timeouts; without the 3 s wait
-//!    it failed 1.2 / 2.3 / 5.8 % on seeds 20001–, with more collisions.
+//!    it failed 1.2 / 2.3 / 5.8 % on seeds 20001–, with more collisions. The same applies to a
+//!    CAV standing [`STALL_BEFORE_ENTRY_M`] or more before its route's junction entry with no
+//!    vehicle ahead in its lane within [`STALL_FREE_AHEAD_M`]. Why: traces of timeouts showed the
+//!    policy leaving CAVs standing for a minute on the open approach, 30 m out, beside cars
+//!    parked on the shoulder. It cut failures at 1 / 2 / 3 CAVs from 203 to 131 of 9,000 and
+//!    from 149 to 110 of 6,000 (seeds 20001–, 30001–, 40001– and 50001–, 60001–61000; timeouts
+//!    146 → 73 and 104 → 70, collisions level); from 12 m before the entry: 157 and 123, from
+//!    4 m: 133.
 //! 4. **Conflict check**: the command (with the earlier checks' changes) is replaced by
-//!    braking when it leads into a predicted conflict that braking can still avoid.
+//!    braking when it leads into a predicted conflict that braking can still avoid or put off.
 //!
 //! **The CAVs are coordinated**: the RSU commands them all, so it checks them one after another,
 //! the CAV furthest along its route past the junction entry first (then by command index). A CAV
@@ -140,9 +147,10 @@ pub struct SafetyConfig {
     pub follow_min_gap_m: f32,
     /// Headway: the deceleration it holds a CAV to, m/s² (positive).
     pub follow_brake_mps2: f32,
-    /// Clearing: a CAV inside the junction (past its route's entry, before its exit) slower
-    /// than [`CLEAR_BELOW_MPS`] that the policy gives less than this acceleration, m/s², gets
-    /// it, tracking its route, when that has no predicted conflict. 0 switches it off.
+    /// Clearing: a CAV inside the junction (past its route's entry, before its exit), or well
+    /// before it with its lane free ([`STALL_BEFORE_ENTRY_M`]), slower than [`CLEAR_BELOW_MPS`]
+    /// that the policy gives less than this acceleration, m/s², gets it, tracking its route,
+    /// when that has no predicted conflict. 0 switches it off.
     pub clear_accel_mps2: f32,
     /// Clearing: how long the CAV must have been slower than [`CLEAR_BELOW_MPS`] first, s.
     pub clear_after_s: f32,
@@ -318,6 +326,11 @@ fn in_lane(ego: &BevObject, o: &BevObject) -> Option<f32> {
 /// 0.6 / 1.8 / 4.1, 0.9 / 2.5 / 5.8, 0.8 / 2.0 / 3.7 % at 1 / 2 / 3 CAVs (seeds 20001–, 30001–,
 /// 40001–41000), with fewer collisions and timeouts alike; 3 m/s was level with 2.
 pub const CLEAR_BELOW_MPS: f32 = 2.0;
+/// Clearing also moves a CAV standing this far or farther before its route's junction entry,
+/// m, ...
+pub const STALL_BEFORE_ENTRY_M: f32 = 8.0;
+/// ... with no vehicle ahead in its lane within this gap, m.
+pub const STALL_FREE_AHEAD_M: f32 = 10.0;
 /// Clearing's command must keep this far from every other road user over the horizon, m.
 pub const CLEAR_MARGIN_M: f32 = 1.0;
 
@@ -507,10 +520,19 @@ impl SafetyFilter {
             };
             let stood_s = (frame.stamp_ns - since) as f32 * 1e-9;
             let stalled = route.filter(|r| {
+                let inside = progress[i] > 0.0 && progress[i] < r.s_exit() - r.s_entry();
+                // Well before the junction with its lane free ahead: nothing to wait for.
+                let free = progress[i] < -STALL_BEFORE_ENTRY_M
+                    && !objects.iter().any(|o| {
+                        o.id != ego.id
+                            && in_lane(ego, o).is_some_and(|along| {
+                                along > 0.0
+                                    && along - (ego.length + o.length) / 2.0 < STALL_FREE_AHEAD_M
+                            })
+                    });
                 clear > 0.0
                     && stood_s >= self.cfg.clear_after_s
-                    && progress[i] > 0.0
-                    && progress[i] < r.s_exit() - r.s_entry()
+                    && (inside || free)
                     && standing
                     && cmd.accel < clear
             });
@@ -1298,9 +1320,9 @@ mod tests {
         assert_eq!(o.clearings, 1);
         assert_eq!(c.accel, SafetyConfig::default().clear_accel_mps2);
         assert_ne!(c.flags & flags::SAFETY_OVERRIDE, 0);
-        // Not before it has stood for clear_after_s, not before the junction, not with a car
-        // standing across its way 1 m ahead (1 m/s² covers 2 m in the
-        // horizon), not when switched off.
+        // Not before it has stood for clear_after_s, not just before the junction (5 m before
+        // its entry: it may be waiting to go), not with a car standing across its way 1 m ahead
+        // (1 m/s² covers 2 m in the horizon), not when switched off.
         assert_eq!(
             stand(&mut filter(), 0.0, &[], 2).0,
             SafetyOutcome::default()
@@ -1324,6 +1346,24 @@ mod tests {
         })
         .unwrap();
         assert_eq!(stand(&mut off, 0.0, &[], 3).0, SafetyOutcome::default());
+    }
+
+    #[test]
+    fn a_cav_standing_well_before_the_junction_with_its_lane_free_is_moved_on() {
+        // 15 m before the junction entry (x = −5), nothing ahead: the policy has no reason to
+        // stand there.
+        let (o, c) = stand(&mut filter(), -20.0, &[], 3);
+        assert_eq!(o.clearings, 1);
+        assert_eq!(c.accel, SafetyConfig::default().clear_accel_mps2);
+        // Queued 5 m behind a car standing in its lane (bumper to bumper): left alone.
+        let ahead = car(2, -20.0 + 4.6 + 5.0, 0.0, 0.0, 0.0);
+        assert_eq!(
+            stand(&mut filter(), -20.0, &[ahead], 3).0,
+            SafetyOutcome::default()
+        );
+        // A car parked on the shoulder beside the lane does not make a queue.
+        let parked = car(2, -20.0 + 4.6 + 5.0, -3.0, 0.0, 0.0);
+        assert_eq!(stand(&mut filter(), -20.0, &[parked], 3).0.clearings, 1);
     }
 
     #[test]
