@@ -521,20 +521,24 @@ impl SafetyFilter {
             let stood_s = (frame.stamp_ns - since) as f32 * 1e-9;
             let stalled = route.filter(|r| {
                 let inside = progress[i] > 0.0 && progress[i] < r.s_exit() - r.s_entry();
-                // Well before the junction with its lane free ahead: nothing to wait for.
-                let free = progress[i] < -STALL_BEFORE_ENTRY_M
-                    && !objects.iter().any(|o| {
-                        o.id != ego.id
-                            && in_lane(ego, o).is_some_and(|along| {
-                                along > 0.0
-                                    && along - (ego.length + o.length) / 2.0 < STALL_FREE_AHEAD_M
-                            })
-                    });
+                // Well before the junction with its lane free ahead: nothing to wait for (the
+                // scan of the lane only for a CAV that has stood long enough).
+                let free = || {
+                    progress[i] < -STALL_BEFORE_ENTRY_M
+                        && !objects.iter().any(|o| {
+                            o.id != ego.id
+                                && in_lane(ego, o).is_some_and(|along| {
+                                    along > 0.0
+                                        && along - (ego.length + o.length) / 2.0
+                                            < STALL_FREE_AHEAD_M
+                                })
+                        })
+                };
                 clear > 0.0
                     && stood_s >= self.cfg.clear_after_s
-                    && (inside || free)
                     && standing
                     && cmd.accel < clear
+                    && (inside || free())
             });
             // Stalled, the command is below `clear`: the reach of both is clear's.
             let reach_accel = if stalled.is_some() { clear } else { cmd.accel };
