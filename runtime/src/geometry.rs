@@ -24,6 +24,8 @@ pub struct Projection {
     pub lateral: f32,
     /// Heading of the centre line there, rad.
     pub heading: f32,
+    /// The nearest segment (its first point's index): a hint for [`RoutePath::project_near`].
+    pub segment: usize,
 }
 
 /// What the observation builder needs to know about a junction.
@@ -214,27 +216,52 @@ impl RoutePath {
     /// The nearest point of the centre line to `p` (the first segment's, on a tie).
     pub fn project(&self, p: [f32; 2]) -> Projection {
         // Every point of a block of segments is within its radius of its centre, so the nearest
-        // segment is no farther than the least (distance to a centre + radius): `limit`. A
-        // block, or a segment (its midpoint's distance less its half length), that cannot come
-        // within `limit` (plus a slack for rounding) is skipped; the segments left are scanned
-        // in order, so the same segment wins as in a full scan.
-        let d2 = |q: [f32; 2]| (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
+        // segment is no farther than the least (distance to a centre + radius).
         let limit = self
             .blocks
             .iter()
-            .map(|&(c, r)| d2(c).sqrt() + r)
-            .fold(f32::INFINITY, f32::min)
-            + PROJECT_SLACK_M;
+            .map(|&(c, r)| dist2(p, c).sqrt() + r)
+            .fold(f32::INFINITY, f32::min);
+        self.project_within(p, limit)
+    }
+
+    /// The same as [`RoutePath::project`] (the same result, bit for bit), faster when segment
+    /// `near` is at or next to the nearest: for a point that moved little since the projection
+    /// that gave `near` (its [`Projection::segment`]), as along a predicted path. Any `near` is
+    /// correct; an index past the end is taken as the last segment.
+    pub fn project_near(&self, p: [f32; 2], near: usize) -> Projection {
+        let mut hint = (f32::INFINITY, 0.0f32, 0.0f32, 0usize);
+        self.consider(p, near.min(self.points.len() - 2), &mut hint);
+        self.project_within(p, hint.0.sqrt())
+    }
+
+    /// Whether the centre line may come within `d` of `p`, m: false only if it does not (a
+    /// quick test on the blocks of segments, before a [`RoutePath::project`] that would be
+    /// thrown away beyond `d`).
+    pub fn may_be_within(&self, p: [f32; 2], d: f32) -> bool {
+        let d = d + PROJECT_SLACK_M;
+        self.blocks
+            .iter()
+            .any(|&(c, r)| dist2(p, c) <= (d + r).powi(2))
+    }
+
+    /// [`RoutePath::project`] given `limit`, m: a distance the nearest segment is known to be
+    /// within. A block, or a segment (its midpoint's distance less its half length), that cannot
+    /// come within `limit` (plus a slack for rounding) is skipped; the segments left are
+    /// scanned in order, so the same segment wins as in a full scan (every segment tied for
+    /// the nearest is within `limit`).
+    fn project_within(&self, p: [f32; 2], limit: f32) -> Projection {
+        let limit = limit + PROJECT_SLACK_M;
         let n = self.points.len() - 1;
         let mut best = (f32::INFINITY, 0.0f32, 0.0f32, 0usize);
         for (k, &(c, r)) in self.blocks.iter().enumerate() {
-            if d2(c) > (limit + r).powi(2) {
+            if dist2(p, c) > (limit + r).powi(2) {
                 continue;
             }
             for i in k * BLOCK..((k + 1) * BLOCK).min(n) {
                 let (a, b) = (self.points[i], self.points[i + 1]);
                 let half = 0.5 * (self.s[i + 1] - self.s[i]);
-                if d2([(a[0] + b[0]) * 0.5, (a[1] + b[1]) * 0.5]) > (limit + half).powi(2) {
+                if dist2(p, [(a[0] + b[0]) * 0.5, (a[1] + b[1]) * 0.5]) > (limit + half).powi(2) {
                     continue;
                 }
                 self.consider(p, i, &mut best);
@@ -245,6 +272,7 @@ impl RoutePath {
             s: best.1,
             lateral: best.2,
             heading: segment_heading(self.points[i], self.points[i + 1]),
+            segment: i,
         }
     }
 
@@ -266,11 +294,7 @@ impl RoutePath {
 
     /// The centre-line point and heading at arc length `s` (clamped to the path).
     pub fn point_at(&self, s: f32) -> ([f32; 2], f32) {
-        let n = self.points.len();
-        let mut i = 0;
-        while i + 2 < n && self.s[i + 1] < s {
-            i += 1;
-        }
+        let i = self.segment_at(s);
         let (a, b) = (self.points[i], self.points[i + 1]);
         let seg = self.s[i + 1] - self.s[i];
         let t = ((s - self.s[i]) / seg).clamp(0.0, 1.0);
@@ -303,13 +327,21 @@ impl RoutePath {
 
     /// Heading of the centre line at arc length `s` (clamped to the path), rad.
     pub fn heading_at(&self, s: f32) -> f32 {
-        let n = self.points.len();
-        let mut i = 0;
-        while i + 2 < n && self.s[i + 1] < s {
-            i += 1;
-        }
+        let i = self.segment_at(s);
         segment_heading(self.points[i], self.points[i + 1])
     }
+
+    /// The segment that arc length `s` falls in: the first whose end is at or past `s` (the
+    /// last one past the path's end; the first for NaN).
+    fn segment_at(&self, s: f32) -> usize {
+        // The ends of all segments but the last, ascending: how many lie before `s`.
+        let ends = &self.s[1..self.s.len() - 1];
+        ends.partition_point(|&e| e < s)
+    }
+}
+
+fn dist2(p: [f32; 2], q: [f32; 2]) -> f32 {
+    (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)
 }
 
 fn segment_heading(a: [f32; 2], b: [f32; 2]) -> f32 {
@@ -520,13 +552,54 @@ mod tests {
                 segment_heading(pts[best.3], pts[best.3 + 1]),
             )
         };
+        let n = pts.len() - 1;
         for x in -40..=40 {
             for y in -30..=50 {
                 let p = [x as f32 * 0.75, y as f32 * 0.75];
                 let got = path.project(p);
                 assert_eq!((got.s, got.lateral, got.heading), full(p), "at {p:?}");
+                // From any hint (one past the end too), the same projection, segment and all.
+                for near in 0..=n {
+                    assert_eq!(path.project_near(p, near), got, "at {p:?} from {near}");
+                }
+                // The quick test never rules out a point that is within the distance.
+                for d in [0.1, 1.2, 4.0] {
+                    if got.lateral.abs() <= d {
+                        assert!(path.may_be_within(p, d), "at {p:?} within {d}");
+                    }
+                }
             }
         }
+        // And it does rule out points far from the line.
+        assert!(!path.may_be_within([100.0, -100.0], 1.2));
+        assert!(!path.may_be_within([-5.0, -15.0], 1.2));
+    }
+
+    #[test]
+    fn point_at_and_heading_at_find_the_segment_of_an_arc_length() {
+        // Segments of 1, 2 and 3 m along x, then 4 m along y.
+        let pts = [[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [6.0, 0.0], [6.0, 4.0]];
+        let path = RoutePath::new(&pts, 1.0, 6.0).unwrap();
+        for (s, want) in [
+            (-1.0, [0.0, 0.0]),
+            (0.5, [0.5, 0.0]),
+            (1.0, [1.0, 0.0]),
+            (2.9, [2.9, 0.0]),
+            (6.0, [6.0, 0.0]),
+            (8.0, [6.0, 2.0]),
+            (20.0, [6.0, 4.0]),
+        ] {
+            let (p, _) = path.point_at(s);
+            assert!(
+                (p[0] - want[0]).abs() < 1e-5 && (p[1] - want[1]).abs() < 1e-5,
+                "{s}: {p:?}"
+            );
+        }
+        let up = core::f32::consts::FRAC_PI_2;
+        assert!(path.heading_at(5.9).abs() < 1e-6);
+        assert!((path.heading_at(6.1) - up).abs() < 1e-6);
+        assert!((path.heading_at(99.0) - up).abs() < 1e-6);
+        assert!(path.heading_at(f32::NAN).abs() < 1e-6);
     }
 
     #[test]

@@ -461,13 +461,18 @@ impl SafetyFilter {
         let mut ego_of: [Option<&BevObject>; MAX_CAVS] = [None; MAX_CAVS];
         let mut route_of: [Option<&RoutePath>; MAX_CAVS] = [None; MAX_CAVS];
         let mut progress = [f32::NEG_INFINITY; MAX_CAVS];
+        // The segment of its route each CAV's pose projects to: a hint for the projections of
+        // its predicted poses ([`RoutePath::project_near`]).
+        let mut segment = [0usize; MAX_CAVS];
         let mut order = [0usize; MAX_CAVS];
         for i in 0..n {
             let r = &reports[i];
             ego_of[i] = objects.iter().find(|o| o.id == r.object_id);
             route_of[i] = map.route(r.route_entry, r.route_exit);
             if let (Some(e), Some(route)) = (ego_of[i], route_of[i]) {
-                progress[i] = route.project([e.x, e.y]).s - route.s_entry();
+                let p = route.project([e.x, e.y]);
+                progress[i] = p.s - route.s_entry();
+                segment[i] = p.segment;
             }
             order[i] = i;
             // Insertion sort, stable: fewer than MAX_CAVS entries.
@@ -498,9 +503,9 @@ impl SafetyFilter {
             let route = route_of[i];
             let mut steering = Steering::Held(cmd.steer_rate);
             if let Some(route) = route {
-                if self.keep_lane(ego, wheel, route, cmd) {
-                    steering = Steering::Track(route);
-                    cmd.steer_rate = self.pursue(ego, wheel, route);
+                if self.keep_lane(ego, wheel, (route, segment[i]), cmd) {
+                    steering = Steering::Track(route, segment[i]);
+                    cmd.steer_rate = self.pursue(ego, wheel, route, segment[i]);
                     cmd.flags |= flags::SAFETY_OVERRIDE;
                     outcome.lane_corrections += 1;
                 }
@@ -552,16 +557,16 @@ impl SafetyFilter {
                         ego,
                         wheel,
                         clear,
-                        Steering::Track(route),
+                        Steering::Track(route, segment[i]),
                         (near, cavs),
                         wide,
                     )
                     .is_none()
                 {
                     cmd.accel = clear;
-                    cmd.steer_rate = self.pursue(ego, wheel, route);
+                    cmd.steer_rate = self.pursue(ego, wheel, route, segment[i]);
                     cmd.flags |= flags::SAFETY_OVERRIDE;
-                    steering = Steering::Track(route);
+                    steering = Steering::Track(route, segment[i]);
                     outcome.clearings += 1;
                 }
             }
@@ -732,6 +737,9 @@ impl SafetyFilter {
             let Some(route) = map.route_by_index(k) else {
                 continue;
             };
+            if !route.may_be_within([o.x, o.y], ROUTE_MATCH_M) {
+                continue;
+            }
             let p = route.project([o.x, o.y]);
             if p.lateral.abs() > ROUTE_MATCH_M
                 || wrap_angle(o.heading - p.heading).abs() > ROUTE_MATCH_RAD
@@ -895,36 +903,59 @@ impl SafetyFilter {
 
     /// The lane guard: whether `ego` under `cmd` would stray more than
     /// [`SafetyConfig::lane_limit_m`] from `route`'s centre line within
-    /// [`SafetyConfig::lane_horizon_s`], and tracking the line strays less.
-    fn keep_lane(&self, ego: &BevObject, wheel: f32, route: &RoutePath, cmd: &CavCommand) -> bool {
+    /// [`SafetyConfig::lane_horizon_s`], and tracking the line strays less. `segment`: the one
+    /// `ego`'s pose projects to (a hint).
+    fn keep_lane(
+        &self,
+        ego: &BevObject,
+        wheel: f32,
+        (route, segment): (&RoutePath, usize),
+        cmd: &CavCommand,
+    ) -> bool {
         if !self.cfg.lane_limit_m.is_finite() {
             return false;
         }
         let stray = |steering| {
+            // Each step's projection starts from the last one's segment (the same result).
+            let mut near = segment;
             self.rollout(ego, wheel, cmd.accel, steering, self.lane_steps)
-                .map(|(_, me)| route.project(me.c).lateral.abs())
+                .map(|(_, me)| {
+                    let p = route.project_near(me.c, near);
+                    near = p.segment;
+                    p.lateral.abs()
+                })
                 .fold(0.0f32, f32::max)
         };
         let planned = stray(Steering::Held(cmd.steer_rate));
-        planned > self.cfg.lane_limit_m && stray(Steering::Track(route)) < planned
+        planned > self.cfg.lane_limit_m && stray(Steering::Track(route, segment)) < planned
     }
 
     /// [`SafetyFilter::tracking_rate`] from `ego`'s BEV pose and speed.
-    fn pursue(&self, ego: &BevObject, wheel: f32, route: &RoutePath) -> f32 {
-        self.tracking_rate((ego.x, ego.y, ego.heading, ego.speed()), wheel, route)
+    fn pursue(&self, ego: &BevObject, wheel: f32, route: &RoutePath, segment: usize) -> f32 {
+        self.tracking_rate(
+            (ego.x, ego.y, ego.heading, ego.speed()),
+            wheel,
+            route,
+            segment,
+        )
+        .0
     }
 
     /// The steering rate that turns the wheels from `wheel`, within [`LANE_STEER_TIME_S`], to the
     /// pure-pursuit angle towards `route`'s centre line [`lookahead_m`] ahead of a CAV at pose
-    /// `(x, y, heading, speed)`; within the steering limits.
+    /// `(x, y, heading, speed)`; within the steering limits. With the segment the pose projects
+    /// to, for the next call: `near` is a segment at or next to it (a hint,
+    /// [`RoutePath::project_near`]; any is correct).
     fn tracking_rate(
         &self,
         (x, y, heading, v): (f32, f32, f32, f32),
         wheel: f32,
         route: &RoutePath,
-    ) -> f32 {
+        near: usize,
+    ) -> (f32, usize) {
         let ld = lookahead_m(v);
-        let s = route.project([x, y]).s;
+        let p = route.project_near([x, y], near);
+        let s = p.s;
         let (target, _) = route.point_at(s + ld);
         let (dx, dy) = (target[0] - x, target[1] - y);
         let alpha = wrap_angle(dy.atan2(dx) - heading);
@@ -934,7 +965,10 @@ impl SafetyFilter {
             .atan()
             .clamp(-max, max);
         let rate = self.cfg.max_steer_rate;
-        ((want - wheel) / LANE_STEER_TIME_S).clamp(-rate, rate)
+        (
+            ((want - wheel) / LANE_STEER_TIME_S).clamp(-rate, rate),
+            p.segment,
+        )
     }
 
     /// The CAV's bodies at `step_s`, `2 step_s`, … `steps step_s` under `accel` and `steering`:
@@ -945,7 +979,7 @@ impl SafetyFilter {
         ego: &'a BevObject,
         wheel: f32,
         accel: f32,
-        steering: Steering<'a>,
+        mut steering: Steering<'a>,
         steps: usize,
     ) -> impl Iterator<Item = (f32, Body)> + 'a {
         let (dt, max, wheelbase) = (self.cfg.step_s, self.cfg.max_steer, self.cfg.wheelbase_m);
@@ -958,9 +992,15 @@ impl SafetyFilter {
         );
         (1..=steps).map(move |k| {
             let (x, y, heading, v, steer) = &mut state;
-            let rate = match steering {
-                Steering::Held(rate) => rate,
-                Steering::Track(route) => self.tracking_rate((*x, *y, *heading, *v), *steer, route),
+            let rate = match &mut steering {
+                Steering::Held(rate) => *rate,
+                // Each step's projection starts from the last one's segment.
+                Steering::Track(route, near) => {
+                    let (rate, seg) =
+                        self.tracking_rate((*x, *y, *heading, *v), *steer, route, *near);
+                    *near = seg;
+                    rate
+                }
             };
             *steer = (*steer + rate * dt).clamp(-max, max);
             let v_next = (*v + accel * dt).max(0.0);
@@ -1090,7 +1130,9 @@ enum Steering<'r> {
     Held(f32),
     /// Tracking the route's centre line, the rate re-taken every step (the lane guard, which
     /// re-takes it every tick).
-    Track(&'r RoutePath),
+    /// With a segment at or next to the one the CAV's pose projects to (a hint; any is
+    /// correct).
+    Track(&'r RoutePath, usize),
 }
 
 /// How soon the lane guard wants the wheels at the tracking angle, s.
@@ -1196,7 +1238,7 @@ mod tests {
                 .map(|(_, b)| route.project(b.c).lateral.abs())
                 .fold(0.0f32, f32::max)
         };
-        assert!(stray(Steering::Track(&route)) < stray(Steering::Held(0.0)));
+        assert!(stray(Steering::Track(&route, 0)) < stray(Steering::Held(0.0)));
     }
 
     #[test]
