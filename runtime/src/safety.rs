@@ -66,6 +66,12 @@
 //!   Failures at 1 / 2 / 3 CAVs went from 0.6 / 1.8 / 4.1, 0.9 / 2.5 / 5.8, 0.8 / 2.0 / 3.7 %
 //!   to 0.6 / 1.3 / 3.7, 0.9 / 2.2 / 5.3, 0.6 / 1.7 / 3.5 % (seeds 20001–, 30001–,
 //!   40001–41000: 222 → 198 of 9,000);
+//! - a road user slower than [`STILL_BELOW_MPS`] stands. Why: the BEV's velocity noise (the
+//!   plant's is 0.2 m/s an axis) makes a standing car look as if it crept at up to 0.6 m/s, and
+//!   predicted creeping into a CAV's path it made the filter hold the CAV (seed 20414: a CAV
+//!   held for a minute in the junction beside a car that was waiting for it) or left a CAV
+//!   alone as unavoidable. On the seeds above, collisions went from 233 to 203 and timeouts
+//!   from 278 to 302 (failures 511 → 505); at 0.7 m/s, 206 and 309;
 //! - every other BEV road user keeps its perceived speed and its yaw rate: the change of its
 //!   heading over the last [`YAW_BASELINE_S`] of frames the filter has seen (none for
 //!   pedestrians and below [`YAW_MIN_SPEED_MPS`]; at most [`MAX_YAW_RATE`], and the turn ends
@@ -99,7 +105,13 @@
 //! 1 / 2 / 3 CAVs from 92 to 57 of 9,000 episodes and from 68 to 45 of 6,000 (seeds 20001–,
 //! 30001–, 40001– and 50001–, 60001–61000), for more timeouts (106 → 146, 80 → 104): the
 //! failure rate stayed level (198 → 203, 148 → 149), the share of collisions in it fell from 46
-//! to 29 %. Fallback
+//! to 29 %. If braking meets a conflict as soon within the margins, the two are compared once
+//! more at contact (margin 0): braking still wins if it touches later than the command, or not
+//! at all. Why: a CAV creeping at 0.5–1 m/s past a standing CAV, already within 0.1 m of it,
+//! came too close in the first step whatever it did, so it was left alone and crept into it
+//! (2 of 11 collisions at 3 CAVs, seeds 20001–21000). Over seeds 20001–25000 and 30001–35000
+//! at 1 / 2 / 3 CAVs (30,000 episodes), collisions went from 254 to 233 and timeouts from 271
+//! to 278. Fallback
 //! commands are checked too: the fallback's gentle braking may not be enough, and then the harder
 //! brake replaces it. Road users that cannot reach the CAV within the horizon at their speeds are
 //! skipped before any prediction, and so are vehicles following the CAV in its lane (behind its
@@ -577,11 +589,24 @@ impl SafetyFilter {
                 // conflict as soon.
                 let first = cavs & done;
                 let braking = self.conflict(ego, wheel, brake, Steering::Held(0.0), near, cavs);
-                let unavoidable = braking.is_some_and(|b| b <= at)
+                let mut unavoidable = braking.is_some_and(|b| b <= at)
                     && (first == 0
                         || self
                             .conflict(ego, wheel, cmd.accel, steering, 0, first)
                             .is_none());
+                if unavoidable {
+                    // As close as soon within the margins: braking still wins if it puts off (or
+                    // avoids) contact itself.
+                    let touch = |_: &Body| 0.0;
+                    let held = Steering::Held(0.0);
+                    if let Some(c) =
+                        self.meets(ego, wheel, cmd.accel, steering, (near, cavs), touch)
+                    {
+                        unavoidable = self
+                            .meets(ego, wheel, brake, held, (near, cavs), touch)
+                            .is_some_and(|b| b <= c);
+                    }
+                }
                 if unavoidable {
                     outcome.unavoidable += 1;
                 } else {
@@ -816,9 +841,11 @@ impl SafetyFilter {
                 continue;
             }
             let yaw = if ped { 0.0 } else { self.yaw_rate(o, stamp_ns) };
+            // Slower than the BEV's noise lets tell from standing: standing.
+            let still = o.speed() < STILL_BELOW_MPS;
             self.near[n] = Moving {
                 body: b,
-                vel: [o.vx, o.vy],
+                vel: if still { [0.0; 2] } else { [o.vx, o.vy] },
                 yaw,
                 hyp: NO_HYP,
             };
@@ -1020,6 +1047,9 @@ impl SafetyFilter {
 /// 40001–41000 at 1–3 CAVs), CAV–CAV collisions 10 → 7; within noise, and it leaves room for the
 /// prediction's error.
 pub const INNER_MARGIN_M: f32 = 0.1;
+
+/// Road users slower than this, m/s, are predicted standing.
+pub const STILL_BELOW_MPS: f32 = 0.5;
 
 /// Route hypotheses are made for vehicles at least this fast, m/s.
 pub const ROUTE_MIN_SPEED_MPS: f32 = 1.0;
@@ -1787,10 +1817,10 @@ mod tests {
 
     #[test]
     fn a_conflict_braking_cannot_avoid_is_counted_and_left_alone() {
-        // A car already 3 m ahead, standing across the lane: no braking from 10 m/s stops in
-        // time, nor puts the contact off by a prediction step. (Across, so the headway, which
-        // would brake for a car standing in the lane, is not involved.)
-        let standing = car(2, 7.0, 0.0, core::f32::consts::FRAC_PI_2, 0.0);
+        // A car 0.5 m ahead, standing across the lane: from 10 m/s the CAV touches it within the
+        // first prediction step whether it brakes or not. (Across, so the headway, which would
+        // brake for a car standing in the lane, is not involved.)
+        let standing = car(2, 2.3 + 0.5 + 0.95, 0.0, core::f32::consts::FRAC_PI_2, 0.0);
         let (f, mut out) = scene(0.0, &[standing]);
         let before = out;
         let o = filter().apply(&f, &map(), &mut out);
@@ -1804,6 +1834,14 @@ mod tests {
             }
         );
         assert_eq!(out, before);
+        // 3.75 m ahead, braking cannot avoid it either, and within the margins it comes as
+        // close as soon; but it puts the contact itself off by a step (0.5 s against 0.4 s), so
+        // the CAV brakes (and meets it slower).
+        let standing = car(2, 7.0, 0.0, core::f32::consts::FRAC_PI_2, 0.0);
+        let (f, mut out) = scene(0.0, &[standing]);
+        let o = filter().apply(&f, &map(), &mut out);
+        assert_eq!((o.overrides, o.unavoidable), (1, 0));
+        assert_eq!(out.commands[0].accel, -SafetyConfig::default().brake_mps2);
     }
 
     #[test]
@@ -1816,6 +1854,40 @@ mod tests {
         assert_eq!((o.overrides, o.unavoidable), (1, 0));
         assert_eq!(out.commands[0].accel, -SafetyConfig::default().brake_mps2);
         assert_ne!(out.commands[0].flags & flags::SAFETY_OVERRIDE, 0);
+    }
+
+    #[test]
+    fn braking_wins_when_it_keeps_off_the_contact_the_command_makes() {
+        // A CAV at 1.5 m/s, 0.21 m behind a standing car, told to speed up (the headway brakes it
+        // at 2 m/s²): within the margins the command and braking both come too close at the
+        // first step, but at 2 m/s² it touches the car at the second and braking stops it
+        // 0.015 m short.
+        let ahead = car(2, 4.6 + 0.21, 0.0, 0.0, 0.0);
+        let (f, mut out) = scene_with(car(1, 0.0, 0.0, 0.0, 1.5), 0.2, &[ahead]);
+        let o = filter().apply(&f, &map(), &mut out);
+        assert_eq!((o.overrides, o.unavoidable), (1, 0));
+        assert_eq!(out.commands[0].accel, -SafetyConfig::default().brake_mps2);
+        // 0.1 m behind it at 2 m/s, braking touches it as soon as the command: left alone.
+        let ahead = car(2, 4.6 + 0.1, 0.0, 0.0, 0.0);
+        let (f, mut out) = scene_with(car(1, 0.0, 0.0, 0.0, 2.0), 0.2, &[ahead]);
+        let o = filter().apply(&f, &map(), &mut out);
+        assert_eq!(o.unavoidable, 1);
+        assert!(out.commands[0].accel > -SafetyConfig::default().brake_mps2);
+    }
+
+    #[test]
+    fn a_road_user_slower_than_the_bev_noise_is_predicted_standing() {
+        // A car standing 0.45 m beside the CAV's path, 8 m ahead, nose towards it. Perceived
+        // creeping at 0.4 m/s (the BEV's velocity noise is 0.2 m/s a axis) it would come within
+        // 0.1 m of the CAV as it passes; it is predicted standing, and the CAV goes on. At
+        // 0.6 m/s it is taken as moving, and the CAV brakes.
+        let north = core::f32::consts::FRAC_PI_2;
+        for (speed, overrides) in [(0.4, 0), (0.6, 1)] {
+            let side = car(2, 8.0, -0.95 - 0.45 - 2.3, north, speed);
+            let (f, mut out) = scene_with(car(1, 0.0, 0.0, 0.0, 5.0), 0.0, &[side]);
+            let o = filter().apply(&f, &map(), &mut out);
+            assert_eq!(o.overrides, overrides, "at {speed} m/s");
+        }
     }
 
     #[test]
