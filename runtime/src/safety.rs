@@ -70,8 +70,9 @@
 //!   plant's is 0.2 m/s an axis) makes a standing car look as if it crept at up to 0.6 m/s, and
 //!   predicted creeping into a CAV's path it made the filter hold the CAV (seed 20414: a CAV
 //!   held for a minute in the junction beside a car that was waiting for it) or left a CAV
-//!   alone as unavoidable. On the seeds above, collisions went from 233 to 203 and timeouts
-//!   from 278 to 302 (failures 511 → 505); at 0.7 m/s, 206 and 309;
+//!   alone as unavoidable. Over seeds 20001–25000 and 30001–35000 at 1 / 2 / 3 CAVs (30,000
+//!   episodes, with the contact rule below already in), collisions went from 233 to 203 and
+//!   timeouts from 278 to 302 (failures 511 → 505); at 0.7 m/s, 206 and 309;
 //! - every other BEV road user keeps its perceived speed and its yaw rate: the change of its
 //!   heading over the last [`YAW_BASELINE_S`] of frames the filter has seen (none for
 //!   pedestrians and below [`YAW_MIN_SPEED_MPS`]; at most [`MAX_YAW_RATE`], and the turn ends
