@@ -98,8 +98,6 @@ pub struct RoutePath {
     s: HVec<f32, MAX_PATH_POINTS>,
     /// Per [`BLOCK`] segments: a centre and the radius about it that covers them.
     blocks: HVec<([f32; 2], f32), { MAX_PATH_POINTS / BLOCK + 1 }>,
-    /// Per segment: its midpoint and half its length.
-    mids: HVec<([f32; 2], f32), MAX_PATH_POINTS>,
     s_entry: f32,
     s_exit: f32,
     /// The largest curvature inside the junction, 1/m (see [`RoutePath::max_curvature`]).
@@ -160,19 +158,10 @@ impl RoutePath {
                 .push((c, r))
                 .map_err(|_| GeometryError::OverCapacity)?;
         }
-        let mut mids = HVec::new();
-        for i in 0..n {
-            let (a, b) = (pts[i], pts[i + 1]);
-            let mid = [(a[0] + b[0]) * 0.5, (a[1] + b[1]) * 0.5];
-            // n < MAX_PATH_POINTS segments: within capacity.
-            mids.push((mid, 0.5 * (s[i + 1] - s[i])))
-                .map_err(|_| GeometryError::OverCapacity)?;
-        }
         let mut path = RoutePath {
             points: pts,
             s,
             blocks,
-            mids,
             s_entry,
             s_exit,
             kmax: 0.0,
@@ -270,8 +259,9 @@ impl RoutePath {
                 continue;
             }
             for i in k * BLOCK..((k + 1) * BLOCK).min(n) {
-                let (mid, half) = self.mids[i];
-                if dist2(p, mid) > (limit + half).powi(2) {
+                let (a, b) = (self.points[i], self.points[i + 1]);
+                let half = 0.5 * (self.s[i + 1] - self.s[i]);
+                if dist2(p, [(a[0] + b[0]) * 0.5, (a[1] + b[1]) * 0.5]) > (limit + half).powi(2) {
                     continue;
                 }
                 self.consider(p, i, &mut best);
