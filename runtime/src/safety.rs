@@ -71,8 +71,9 @@
 //!   predicted creeping into a CAV's path it made the filter hold the CAV (seed 20414: a CAV
 //!   held for a minute in the junction beside a car that was waiting for it) or left a CAV
 //!   alone as unavoidable. Over seeds 20001–25000 and 30001–35000 at 1 / 2 / 3 CAVs (30,000
-//!   episodes, with the contact rule below already in), collisions went from 233 to 203 and
-//!   timeouts from 278 to 302 (failures 511 → 505); at 0.7 m/s, 206 and 309;
+//!   episodes), collisions went from 254 to 210 and timeouts from 271 to 304 (failures 525 →
+//!   514); with the contact rule below, from 233 / 278 to 203 / 302 (511 → 505); at 0.7 m/s,
+//!   206 / 309;
 //! - every other BEV road user keeps its perceived speed and its yaw rate: the change of its
 //!   heading over the last [`YAW_BASELINE_S`] of frames the filter has seen (none for
 //!   pedestrians and below [`YAW_MIN_SPEED_MPS`]; at most [`MAX_YAW_RATE`], and the turn ends
@@ -108,11 +109,12 @@
 //! failure rate stayed level (198 → 203, 148 → 149), the share of collisions in it fell from 46
 //! to 29 %. If braking meets a conflict as soon within the margins, the two are compared once
 //! more at contact (margin 0): braking still wins if it touches later than the command, or not
-//! at all. Why: a CAV creeping at 0.5–1 m/s past a standing CAV, already within 0.1 m of it,
-//! came too close in the first step whatever it did, so it was left alone and crept into it
-//! (2 of 11 collisions at 3 CAVs, seeds 20001–21000). Over seeds 20001–25000 and 30001–35000
-//! at 1 / 2 / 3 CAVs (30,000 episodes), collisions went from 254 to 233 and timeouts from 271
-//! to 278. Fallback
+//! at all. Why: traces showed CAVs creeping at 0.5–1 m/s past a standing CAV, already within
+//! 0.1 m of it, left alone as unavoidable because they came too close in the first step
+//! whatever they did (in those two seeds, 20811 and 20962, the standing rule above is what
+//! made the difference). Over seeds 20001–25000 and 30001–35000 at 1 / 2 / 3 CAVs (30,000
+//! episodes), collisions went from 254 to 233 and timeouts from 271 to 278; on top of the
+//! standing rule, from 210 / 304 to 203 / 302. Fallback
 //! commands are checked too: the fallback's gentle braking may not be enough, and then the harder
 //! brake replaces it. Road users that cannot reach the CAV within the horizon at their speeds are
 //! skipped before any prediction, and so are vehicles following the CAV in its lane (behind its
