@@ -1881,7 +1881,7 @@ mod tests {
     #[test]
     fn a_road_user_slower_than_the_bev_noise_is_predicted_standing() {
         // A car standing 0.45 m beside the CAV's path, 8 m ahead, nose towards it. Perceived
-        // creeping at 0.4 m/s (the BEV's velocity noise is 0.2 m/s a axis) it would come within
+        // creeping at 0.4 m/s (the BEV's velocity noise is 0.2 m/s an axis) it would come within
         // 0.1 m of the CAV as it passes; it is predicted standing, and the CAV goes on. At
         // 0.6 m/s it is taken as moving, and the CAV brakes.
         let north = core::f32::consts::FRAC_PI_2;
