@@ -12,8 +12,8 @@
 //! 2. **Headway**: a CAV too close behind a vehicle in its lane, and not pulling away, brakes at
 //!    least gently ([`SafetyConfig::follow_time_gap_s`]). Why: the policies follow 1–2 m behind
 //!    at 6–8 m/s, and when the one ahead brakes hard no brake is late enough to miss. At 3 CAVs
-//!    it cut failures from 7.3 to 6.0 % and from 9.7 to 7.7 % (seeds 20001– and 30001–21000 /
-//!    31000), and left 1–2 CAVs within noise.
+//!    it cut failures from 7.3 to 6.0 % and from 9.7 to 7.7 % (seeds 20001–21000 and
+//!    30001–31000), and left 1–2 CAVs within noise.
 //! 3. **Clearing**: a CAV inside the junction that has been slower than [`CLEAR_BELOW_MPS`] for
 //!    [`SafetyConfig::clear_after_s`] and that the policy gives less than
 //!    [`SafetyConfig::clear_accel_mps2`] gets that acceleration, tracking its route's centre
@@ -119,8 +119,8 @@
 //! brake replaces it. Road users that cannot reach the CAV within the horizon at their speeds are
 //! skipped before any prediction, and so are vehicles following the CAV in its lane (behind its
 //! rear bumper, within 45° of its heading, across by at most the two half widths plus
-//! [`FOLLOWER_LATERAL_M`]): the rear is theirs to watch. Every command either check changed is
-//! flagged [`flags::SAFETY_OVERRIDE`]. The filter allocates nothing.
+//! [`FOLLOWER_LATERAL_M`]): the rear is theirs to watch. Every command any of these checks
+//! changed is flagged [`flags::SAFETY_OVERRIDE`]. The filter allocates nothing.
 
 use crate::geometry::{wrap_angle, JunctionGeometry, RoutePath};
 use crate::wire::{flags, BevFrame, BevObject, CavCommand, CommandFrame, ObjectClass, MAX_CAVS};
@@ -139,7 +139,7 @@ pub struct SafetyConfig {
     pub step_s: f32,
     /// Deceleration of the braking plan, m/s² (positive).
     pub brake_mps2: f32,
-    /// Extra clearance between discs, m.
+    /// Extra clearance between two bodies (vehicles' boxes, pedestrians' discs), m.
     pub margin_m: f32,
     /// The CAVs' wheelbase, m.
     pub wheelbase_m: f32,
