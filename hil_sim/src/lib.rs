@@ -10,8 +10,8 @@
 //!   [`v2i`] (latency, loss, watchdog).
 //! - [`scenario`] (seeded episode schedules), [`controllers`] (`rule`, `rule-bev`, `aim`),
 //!   [`episode`] (the runner, outcomes and metrics, batches over threads and their summary),
-//!   [`reward`] (the paper's terms), [`env`] (the RL interface: reset / step over N environments
-//!   with `runtime::obs` observations).
+//!   [`reward`] (the paper's terms), [`env`](mod@env) (the RL interface: reset / step over N
+//!   environments with `runtime::obs` observations).
 //! - [`sil`]: the RSU runtime as a controller, in-process (`policy`) or as an `rsu serve`
 //!   process over iceoryx2 (software in the loop).
 //! - [`record`], [`render`] (SVG) and [`dataset`] (inD-format CSV).

@@ -349,7 +349,7 @@ pub const STALL_FREE_AHEAD_M: f32 = 10.0;
 /// Clearing's command must keep this far from every other road user over the horizon, m.
 pub const CLEAR_MARGIN_M: f32 = 1.0;
 
-/// Lateral slack of [`follows`]'s same-lane test, m.
+/// Lateral slack of `follows`'s same-lane test, m.
 pub const FOLLOWER_LATERAL_M: f32 = 0.5;
 
 /// The safety filter.

@@ -22,9 +22,9 @@
 //!   listener (event-driven, no spinning), takes each frame, asks the [`DeadlineMonitor`] about
 //!   it, hands it to the RT thread through an `rtrb` ring and unparks it, then parks until the
 //!   RT answer comes back through the other ring or the frame's fallback time
-//!   ([`FrameVerdict::fallback_at_ns`]) passes — whichever is first is published, so every
-//!   accepted frame is answered exactly once and on time. It also sends the stale-input
-//!   fallbacks.
+//!   ([`FrameVerdict::fallback_at_ns`](crate::deadline::FrameVerdict::fallback_at_ns))
+//!   passes — whichever is first is published, so every accepted frame is answered exactly
+//!   once and on time. It also sends the stale-input fallbacks.
 //! - **RT** (`rsu-rt`): [`RtWorker::tick`] — map check, observation, role policies, safety
 //!   filter ([`Controller::process`]), its own deadline check — for each job. Memory locked, the
 //!   thread pinned to the last CPU and given SCHED_FIFO priority where permitted. It never
