@@ -143,6 +143,11 @@ impl Env {
         self.cavs
     }
 
+    /// The plant's configuration (reward weights included).
+    pub fn config(&self) -> &crate::config::SimConfig {
+        &self.setup.cfg
+    }
+
     /// The world (for inspection and rendering).
     pub fn world(&self) -> &World {
         &self.world

@@ -32,10 +32,11 @@
 //! `threads` threads; each environment's sampling noise comes from its own seeded stream, so the
 //! result does not depend on the thread count. A CAV's trajectory runs from the step the RSU
 //! first sees it to the step it leaves the junction (absorbing, with the task reward), or to
-//! its own crash, leaving the road or running out of time (absorbing, with the penalty). An
-//! episode end it did not cause — another road user's crash, another CAV's failure, the
-//! scenario's horizon — cuts its trajectory off, and GAE bootstraps from the critic's value of
-//! where it was ([`Transition::bootstrap`]). Exploration noise is fresh every step, or held for
+//! its own crash or leaving the road (absorbing, with the penalty). An episode end it did not
+//! cause — another road user's crash, another CAV's failure — cuts its trajectory off, and GAE
+//! bootstraps from the critic's value of where it was ([`Transition::bootstrap`]). Running out of
+//! time (its own limit or the scenario's horizon) is absorbing with the penalty, or, with
+//! [`MappoConfig::time_limit`] `bootstrap`, a cut like the others, without the penalty. Exploration noise is fresh every step, or held for
 //! `noise_hold_steps`.
 //!
 //! **Update**: GAE(λ) advantages and returns per trajectory ([`gae`]), advantages normalised over
@@ -190,8 +191,35 @@ pub struct MappoConfig {
     pub per_beta0: f64,
     /// Priority floor ε.
     pub per_eps: f64,
-    /// Updates at the start that train only the critic.
+    /// Updates at the start that train only the critic (at most; see
+    /// `critic_warmup_explained_variance`).
     pub critic_warmup_updates: usize,
+    /// The critic's warm-up ends early, after at least one update, once the explained variance
+    /// of the returns by the rollout's values reaches this (MAPPO and SB3 watch the same
+    /// number); `None`: warm up for exactly `critic_warmup_updates`.
+    pub critic_warmup_explained_variance: Option<f64>,
+    /// The critic's loss on the normalised value error `e`: `"mse"` (`e²/2`) or `"huber"`
+    /// (`e²/2` for `|e| ≤ huber_delta`, linear beyond, as MAPPO's `use_huber_loss`).
+    pub value_loss: ValueLoss,
+    /// The Huber loss's threshold, in normalised return units (MAPPO's 10).
+    pub huber_delta: f64,
+    /// PPO's value clipping (MAPPO's `use_clipped_value_loss`): the new value is kept within
+    /// this of the rollout's value, in normalised units, and the larger of the clipped and the
+    /// unclipped loss is taken; `None`: off.
+    pub value_clip: Option<f64>,
+    /// How a CAV's own timeout ends its trajectory. `"terminal"`: absorbing, with the timeout
+    /// penalty — which the observation cannot predict, since the CAV's observation at the limit
+    /// is the one it had for the ~800 steps before. `"bootstrap"`: a truncation, as SB3's
+    /// `TimeLimit.truncated` and MAPPO's `use_proper_time_limits` treat it: GAE bootstraps from
+    /// the critic's value where the CAV is, and the timeout penalty is not charged (waiting is
+    /// still charged every step, by the reward's time penalty). Evaluation and outcomes are
+    /// unchanged: a timeout is a failure either way.
+    pub time_limit: TimeLimit,
+    /// A fresh actor's (`--no-pretrain`) head starts with its weights ×0.01 and the bias that
+    /// maps its output to 0 m/s² and 0 rad/s (CleanRL's small-std output layer). The affine
+    /// squash maps 0 to the middle of the limits, −1.5 m/s² for −6…3, so a fresh head with bias
+    /// 0 brakes every CAV to a stop. Pre-trained actors keep their own head.
+    pub centred_head: bool,
     /// Trunk widths of a freshly initialised actor (a pre-trained one keeps its own).
     pub hidden: Vec<usize>,
     /// The critic's trunk widths.
@@ -236,6 +264,26 @@ pub struct MappoConfig {
     pub select_z: f64,
 }
 
+/// The critic's loss ([`MappoConfig::value_loss`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ValueLoss {
+    /// Half the squared error.
+    Mse,
+    /// Huber's loss with threshold [`MappoConfig::huber_delta`].
+    Huber,
+}
+
+/// How a CAV's own timeout ends its trajectory ([`MappoConfig::time_limit`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TimeLimit {
+    /// Absorbing, with the timeout penalty.
+    Terminal,
+    /// A truncation: bootstrapped from the critic, no timeout penalty.
+    Bootstrap,
+}
+
 /// First seed of the model-selection episodes ([`MappoConfig::select_every`]).
 pub const SELECT_SEED0: u64 = 1_000_000_001;
 
@@ -268,6 +316,12 @@ impl Default for MappoConfig {
             per_beta0: 0.4,
             per_eps: 1e-3,
             critic_warmup_updates: 3,
+            critic_warmup_explained_variance: None,
+            value_loss: ValueLoss::Mse,
+            huber_delta: 10.0,
+            value_clip: None,
+            time_limit: TimeLimit::Terminal,
+            centred_head: true,
             hidden: vec![256, 256],
             critic_hidden: vec![256, 256],
             d_model: 64,
@@ -362,6 +416,18 @@ impl MappoConfig {
         }
         if !pos(self.per_eps) {
             return bad("per_eps", "must be positive");
+        }
+        if self
+            .critic_warmup_explained_variance
+            .is_some_and(|x| !(x.is_finite() && x <= 1.0))
+        {
+            return bad("critic_warmup_explained_variance", "must be finite and ≤ 1");
+        }
+        if !pos(self.huber_delta) {
+            return bad("huber_delta", "must be positive");
+        }
+        if self.value_clip.is_some_and(|c| !pos(c)) {
+            return bad("value_clip", "must be positive");
         }
         let widths_ok =
             |w: &[usize]| (1..=4).contains(&w.len()) && w.iter().all(|&x| (1..=1024).contains(&x));
@@ -615,6 +681,16 @@ impl PolicyNet {
         net
     }
 
+    /// Scales the head's weights by 0.01 and sets its bias so that the output maps to 0 m/s²
+    /// and 0 rad/s under [`to_limits`] ([`MappoConfig::centred_head`]).
+    pub fn centre_head(&mut self) {
+        let (o, n_w) = (self.head.offset, self.head.inputs * self.head.outputs);
+        self.params.data[o..o + n_w]
+            .iter_mut()
+            .for_each(|w| *w *= 0.01);
+        self.params.data[o + n_w..o + n_w + 2].copy_from_slice(&centred_bias());
+    }
+
     /// The trunk widths.
     pub fn hidden(&self) -> &[usize] {
         &self.hidden
@@ -729,6 +805,17 @@ pub fn weight_file(data: &[f32], role: Role, arch: &Architecture) -> WeightFile 
     }
     debug_assert_eq!(at, data.len(), "parameter count of the architecture");
     file
+}
+
+/// The pre-squash output that [`to_limits`] maps to 0 m/s² and 0 rad/s: `atanh(−mid / half)`
+/// per action, with `mid` and `half` the middle and half-width of its limits (for −6…3 m/s²,
+/// `atanh(1/3)` ≈ 0.347).
+pub fn centred_bias() -> [f32; 2] {
+    let l = ActionLimits::default();
+    std::array::from_fn(|j| {
+        let (mid, half) = ((l.low[j] + l.high[j]) / 2.0, (l.high[j] - l.low[j]) / 2.0);
+        (-mid / half).clamp(-0.999, 0.999).atanh() as f32
+    })
 }
 
 /// A squashed action in `(-1, 1)²` mapped to the vehicle's limits (m/s², rad/s).
@@ -1160,6 +1247,8 @@ pub fn run_episode(env: &mut Env, seed: u64, learner: &Learner, rng: &mut Rng) -
     );
     let cavs = env.cavs();
     let hold = learner.cfg.noise_hold_steps.max(1);
+    let truncate = learner.cfg.time_limit == TimeLimit::Bootstrap;
+    let timeout_penalty = env.config().reward.penalty as f32;
     let mut open: Vec<Vec<Transition>> = vec![Vec::new(); cavs];
     let mut done_trajs: Vec<Vec<Transition>> = Vec::new();
     let mut noise = vec![[0.0f64; 2]; cavs];
@@ -1207,15 +1296,15 @@ pub fn run_episode(env: &mut Env, seed: u64, learner: &Learner, rng: &mut Rng) -
         }
         step = env.step(&actions).clone();
         steps += 1;
-        // Agents whose trajectory the episode's end cuts off (an end they did not cause) get
-        // the value of where they are.
+        // Agents whose trajectory the episode's end cuts off (an end they did not cause, or,
+        // with `time_limit: bootstrap`, their own time limit) get the value of where they are.
         let cut: Vec<usize> = if step.done {
             fresh
                 .iter()
                 .map(|(n, _)| *n)
                 .filter(|&n| {
                     let i = step.info.cav.get(n).copied().unwrap_or_default();
-                    step.active[n] && !(i.collided || i.off_road || i.timed_out)
+                    step.active[n] && !(i.collided || i.off_road || (i.timed_out && !truncate))
                 })
                 .collect()
         } else {
@@ -1227,7 +1316,13 @@ pub fn run_episode(env: &mut Env, seed: u64, learner: &Learner, rng: &mut Rng) -
             total += f64::from(t.reward);
             let end = step.done || !step.active[n];
             match cut.iter().position(|&m| m == n) {
-                Some(k) => t.bootstrap = cut_values[k],
+                Some(k) => {
+                    t.bootstrap = cut_values[k];
+                    if step.info.cav.get(n).is_some_and(|i| i.timed_out) {
+                        // A truncation: the time limit's penalty is not the state's doing.
+                        t.reward += timeout_penalty;
+                    }
+                }
                 None => t.terminal = end,
             }
             open[n].push(t);
@@ -1284,6 +1379,61 @@ pub struct UpdateStats {
     pub std: f64,
     /// The actors were updated (false during the critic's warm-up).
     pub actors_trained: bool,
+    /// Per actor tensor, how much the update moved it (the attention branch's included), so
+    /// that a tensor that does not train shows.
+    pub tensors: Vec<TensorChange>,
+    /// RMS change of the critic's parameters in this update.
+    pub critic_rms_change: f64,
+}
+
+/// How one update moved one actor tensor.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct TensorChange {
+    /// The actor: its role's name, or `shared`.
+    pub actor: String,
+    /// The tensor's name in the weight file (`log_std` for σ).
+    pub tensor: String,
+    /// RMS of the change, `√(mean (w_after − w_before)²)`.
+    pub rms_change: f64,
+    /// RMS of the values after the update.
+    pub rms: f64,
+}
+
+fn rms(x: impl Iterator<Item = f64>) -> f64 {
+    let (mut s, mut n) = (0.0, 0usize);
+    for v in x {
+        s += v * v;
+        n += 1;
+    }
+    if n == 0 {
+        0.0
+    } else {
+        (s / n as f64).sqrt()
+    }
+}
+
+/// Per tensor of `after` (in the weight file's order, then log σ), the change from `before`.
+fn tensor_changes(actor: &str, net: &PolicyNet, before: &[f32]) -> Vec<TensorChange> {
+    let after = &net.params.data;
+    let file = net.export(Role::Straight);
+    let mut at = 0;
+    let mut out = Vec::with_capacity(file.tensors.len() + 1);
+    let mut push = |tensor: &str, r: Range<usize>| {
+        out.push(TensorChange {
+            actor: actor.to_string(),
+            tensor: tensor.to_string(),
+            rms_change: rms(r
+                .clone()
+                .map(|i| f64::from(after[i]) - f64::from(before[i]))),
+            rms: rms(r.map(|i| f64::from(after[i]))),
+        });
+    };
+    for t in &file.tensors {
+        push(t.name.as_str(), at..at + t.data.len());
+        at += t.data.len();
+    }
+    push("log_std", at..at + 2);
+    out
 }
 
 /// The state of an online run: actors, critic, their optimisers and the value statistics.
@@ -1305,6 +1455,8 @@ pub struct Learner {
     pub updates: usize,
     /// Under model selection, which training point the actors are from (set at the run's end).
     pub selected: Option<crate::online::Selected>,
+    /// The critic's warm-up is over and the actors train.
+    pub actors_started: bool,
     seed: u64,
 }
 
@@ -1324,11 +1476,17 @@ impl Learner {
             Some(files) => PolicyNet::from_file(&files[role], d, cfg.heads, cfg.init_log_std, rng),
             None => PolicyNet::new(&cfg.hidden, d, cfg.heads, cfg.init_log_std, rng),
         };
-        let (actors, actor_of) = if cfg.shared_actor {
+        let (mut actors, actor_of) = if cfg.shared_actor {
             (vec![make(Role::Straight as usize, &mut rng)], [0, 0, 0])
         } else {
-            ((0..3).map(|r| make(r, &mut rng)).collect(), [0, 1, 2])
+            (
+                (0..3).map(|r| make(r, &mut rng)).collect::<Vec<_>>(),
+                [0, 1, 2],
+            )
         };
+        if init.is_none() && cfg.centred_head {
+            actors.iter_mut().for_each(PolicyNet::centre_head);
+        }
         let critic = CentralCritic::new(&cfg.critic_hidden, d, cfg.heads.max(1), &mut rng);
         Learner {
             actor_opt: actors
@@ -1342,6 +1500,7 @@ impl Learner {
             critic,
             updates: 0,
             selected: None,
+            actors_started: false,
             seed,
             cfg,
         }
@@ -1475,10 +1634,15 @@ impl Learner {
             .sqrt()
             .max(1e-8);
         let adv: Vec<f64> = adv.iter().map(|a| (a - mean) / sd).collect();
-        let td: Vec<f64> = buf
+        // The rollout's values in the updated normalisation: value clipping's anchor.
+        let old: Vec<f32> = buf
             .iter()
-            .zip(&target)
-            .map(|(t, &g)| f64::from(g) - self.norm.normalise(f64::from(t.value)))
+            .map(|t| self.norm.normalise(f64::from(t.value)) as f32)
+            .collect();
+        let td: Vec<f64> = target
+            .iter()
+            .zip(&old)
+            .map(|(&g, &v)| f64::from(g) - f64::from(v))
             .collect();
         let mut per = Prioritized::new(&td, cfg.per_alpha, cfg.per_eps);
         let beta = cfg.per_beta0 + (1.0 - cfg.per_beta0) * progress.clamp(0.0, 1.0);
@@ -1495,7 +1659,14 @@ impl Learner {
         for o in &mut self.actor_opt {
             o.lr = (cfg.actor_lr * keep) as f32;
         }
-        let train_actors = self.updates >= cfg.critic_warmup_updates;
+        if !self.actors_started {
+            let done = self.updates >= cfg.critic_warmup_updates;
+            let good = cfg
+                .critic_warmup_explained_variance
+                .is_some_and(|x| self.updates >= 1 && explained_variance >= x);
+            self.actors_started = done || good;
+        }
+        let train_actors = self.actors_started;
         let per_epoch = n.div_ceil(cfg.minibatch);
         let mut acc = UpdateStats {
             transitions: n,
@@ -1503,6 +1674,9 @@ impl Learner {
             actors_trained: train_actors,
             ..UpdateStats::default()
         };
+        let actors_before: Vec<Vec<f32>> =
+            self.actors.iter().map(|a| a.params.data.clone()).collect();
+        let critic_before = self.critic.params.data.clone();
         let mut batches = 0usize;
         let mut order: Vec<usize> = (0..n).collect();
         for _ in 0..cfg.epochs {
@@ -1524,7 +1698,7 @@ impl Learner {
                     (chunk, vec![1.0; k])
                 };
                 let (critic_out, actor_out) =
-                    self.minibatch(&buf, &idx, &w, &target, &adv, train_actors);
+                    self.minibatch(&buf, &idx, &w, &target, &old, &adv, train_actors);
                 per.refresh(&idx, &critic_out.1);
                 acc.critic_loss += critic_out.0;
                 if let Some(a) = actor_out {
@@ -1554,18 +1728,39 @@ impl Learner {
             .map(|a| a.log_std().iter().map(|&l| f64::from(l).exp()).sum::<f64>() / 2.0)
             .sum::<f64>()
             / k;
+        let names: Vec<&str> = if self.actors.len() == 1 {
+            vec!["shared"]
+        } else {
+            Role::ALL.iter().map(|r| r.name()).collect()
+        };
+        acc.tensors = self
+            .actors
+            .iter()
+            .zip(&actors_before)
+            .zip(names)
+            .flat_map(|((a, before), name)| tensor_changes(name, a, before))
+            .collect();
+        acc.critic_rms_change = rms(self
+            .critic
+            .params
+            .data
+            .iter()
+            .zip(&critic_before)
+            .map(|(a, b)| f64::from(*a) - f64::from(*b)));
         self.updates += 1;
         acc
     }
 
     /// One minibatch: the critic's step (on one thread) and the actors' (on the other). Returns
     /// `((critic loss, new TD errors), actor stats)`.
+    #[allow(clippy::too_many_arguments)]
     fn minibatch(
         &mut self,
         buf: &[&Transition],
         idx: &[usize],
         w: &[f64],
         target: &[f32],
+        old: &[f32],
         adv: &[f64],
         train_actors: bool,
     ) -> ((f64, Vec<f64>), Option<ActorStats>) {
@@ -1588,10 +1783,11 @@ impl Learner {
                 .zip(w)
                 .zip(&pass.value)
                 .map(|((&i, &wi), &v)| {
-                    let e = f64::from(v) - f64::from(target[i]);
-                    td.push(e);
-                    loss += 0.5 * e * e / k; // logged unweighted
-                    (wi * e / k) as f32
+                    let (v, g) = (f64::from(v), f64::from(target[i]));
+                    td.push(v - g);
+                    let (l, d) = value_loss(v, g, f64::from(old[i]), cfg);
+                    loss += l / k; // logged unweighted
+                    (wi * d / k) as f32
                 })
                 .collect();
             critic.backward(&b, &pass, &dv);
@@ -1632,6 +1828,34 @@ impl Learner {
         } else {
             let c = critic_step();
             (c, Some(actors_step()))
+        }
+    }
+}
+
+/// The critic's loss on one normalised value `v` against its target `g`, with the rollout's
+/// value `old` as the clipping anchor ([`MappoConfig::value_loss`], [`MappoConfig::value_clip`]);
+/// returns `(loss, d loss / d v)`.
+pub fn value_loss(v: f64, g: f64, old: f64, cfg: &MappoConfig) -> (f64, f64) {
+    let one = |e: f64| match cfg.value_loss {
+        ValueLoss::Mse => (0.5 * e * e, e),
+        ValueLoss::Huber if e.abs() <= cfg.huber_delta => (0.5 * e * e, e),
+        ValueLoss::Huber => (
+            cfg.huber_delta * (e.abs() - 0.5 * cfg.huber_delta),
+            cfg.huber_delta * e.signum(),
+        ),
+    };
+    let plain = one(v - g);
+    match cfg.value_clip {
+        None => plain,
+        Some(c) => {
+            let vc = old + (v - old).clamp(-c, c);
+            let (lc, dc) = one(vc - g);
+            if lc > plain.0 {
+                // The clipped value is constant in `v` outside the clip range.
+                (lc, if (v - old).abs() < c { dc } else { 0.0 })
+            } else {
+                plain
+            }
         }
     }
 }
@@ -1969,6 +2193,229 @@ mod tests {
     }
 
     #[test]
+    fn a_fresh_centred_head_asks_for_no_acceleration_and_no_steering() {
+        assert!(close(
+            f64::from(centred_bias()[0]),
+            (1.0f64 / 3.0).atanh(),
+            1e-6
+        ));
+        assert!(to_limits([centred_bias()[0].tanh(), 0.0])[0].abs() < 1e-6);
+        let obs = sample(64, 5);
+        let cfg = MappoConfig {
+            hidden: vec![32, 32],
+            d_model: 8,
+            heads: 2,
+            ..MappoConfig::default()
+        };
+        let centred = Learner::new(cfg.clone(), None, 3);
+        for a in &centred.actors {
+            for act in a.deterministic(&obs) {
+                assert!(act[0].abs() < 0.05 && act[1].abs() < 0.01, "{act:?}");
+            }
+        }
+        // Without it, the affine squash's middle: about −1.5 m/s² on average.
+        let plain = Learner::new(
+            MappoConfig {
+                centred_head: false,
+                ..cfg
+            },
+            None,
+            3,
+        );
+        let mean: f32 = plain.actors[1]
+            .deterministic(&obs)
+            .iter()
+            .map(|a| a[0])
+            .sum::<f32>()
+            / obs.len() as f32;
+        assert!(mean < -0.5, "{mean}");
+    }
+
+    #[test]
+    fn value_losses_match_hand_computed_values() {
+        let mut cfg = MappoConfig::default();
+        assert_eq!(value_loss(3.0, 1.0, 0.0, &cfg), (2.0, 2.0));
+        cfg.value_loss = ValueLoss::Huber;
+        cfg.huber_delta = 1.0;
+        assert_eq!(value_loss(1.5, 1.0, 0.0, &cfg), (0.125, 0.5));
+        // |e| = 3 > 1: δ (|e| − δ/2) = 2.5, slope −δ.
+        assert_eq!(value_loss(-2.0, 1.0, 0.0, &cfg), (2.5, -1.0));
+        cfg.value_loss = ValueLoss::Mse;
+        cfg.value_clip = Some(0.5);
+        // v = 2 moved 2 from the old value 0, away from g = −1: the clipped value 0.5 is nearer
+        // the target (loss 1.125) than v (4.5), so the plain loss counts.
+        assert_eq!(value_loss(2.0, -1.0, 0.0, &cfg), (4.5, 3.0));
+        // Moved past the target: the clipped value 0.5 is farther from g = 2 (1.125) than
+        // v = 3 (0.5), so the clipped loss counts and, outside the clip range, has no slope.
+        assert_eq!(value_loss(3.0, 2.0, 0.0, &cfg), (1.125, 0.0));
+        // Inside the clip range both are the same.
+        assert_eq!(value_loss(0.25, 1.0, 0.0, &cfg), (0.28125, -0.75));
+    }
+
+    /// A learner whose actors brake as hard as they can (head weights 0, bias −6), so its CAV
+    /// never moves and runs out of time.
+    fn standing_learner(time_limit: TimeLimit) -> Learner {
+        let cfg = MappoConfig {
+            hidden: vec![16],
+            critic_hidden: vec![16],
+            d_model: 8,
+            heads: 2,
+            time_limit,
+            ..MappoConfig::default()
+        };
+        let mut l = Learner::new(cfg, None, 9);
+        for a in &mut l.actors {
+            let (o, n_w) = (a.head.offset, a.head.inputs * a.head.outputs);
+            a.params.data[o..o + n_w].fill(0.0);
+            a.params.data[o + n_w..o + n_w + 2].copy_from_slice(&[-6.0, 0.0]);
+        }
+        l
+    }
+
+    #[test]
+    fn a_timeout_is_absorbing_or_a_bootstrapped_truncation() {
+        let mut sim = hil_sim::config::SimConfig::default();
+        sim.traffic.major_rate_vph = 0.0;
+        sim.traffic.minor_rate_vph = 0.0;
+        sim.pedestrians.rate_per_crosswalk_ph = 0.0;
+        sim.scenario.parked_share = 0.0;
+        sim.scenario.conflict_share = 0.0;
+        sim.scenario.timeout_s = 5.0;
+        let penalty = sim.reward.penalty as f32;
+        let setup = hil_sim::episode::Setup::new(hil_sim::map::load("cross4").unwrap(), sim);
+        let mut env = Env::new(&setup, 1).unwrap();
+        let mut last = Vec::new();
+        for tl in [TimeLimit::Terminal, TimeLimit::Bootstrap] {
+            let l = standing_learner(tl);
+            let ep = run_episode(&mut env, 4, &l, &mut Rng::new(1));
+            assert_eq!(ep.outcome, Outcome::Timeout);
+            assert_eq!(ep.trajectories.len(), 1);
+            let t = ep.transitions.last().unwrap().clone();
+            // Every step before the last is an ordinary one.
+            assert!(ep.transitions[..ep.transitions.len() - 1]
+                .iter()
+                .all(|t| !t.terminal && t.bootstrap == 0.0));
+            last.push(t);
+        }
+        let (term, trunc) = (&last[0], &last[1]);
+        assert!(term.terminal && term.bootstrap == 0.0);
+        assert!(!trunc.terminal && trunc.bootstrap != 0.0 && trunc.bootstrap.is_finite());
+        // Same episode, same actions: the truncation's reward lacks only the penalty.
+        assert_eq!(term.u, trunc.u);
+        assert!(close(
+            f64::from(trunc.reward),
+            f64::from(term.reward + penalty),
+            1e-5
+        ));
+        assert!(term.reward < -penalty + 1.0);
+        // GAE of the truncated step bootstraps from its value: A = r + γ V(s') − V(s).
+        let g = 0.995;
+        let (a, _) = gae(
+            &[f64::from(trunc.reward)],
+            &[f64::from(trunc.value)],
+            &[false],
+            f64::from(trunc.bootstrap),
+            g,
+            0.95,
+        );
+        let want =
+            f64::from(trunc.reward) + g * f64::from(trunc.bootstrap) - f64::from(trunc.value);
+        assert!(close(a[0], want, 1e-9));
+    }
+
+    #[test]
+    fn the_critic_warm_up_ends_on_explained_variance() {
+        let cfg = MappoConfig {
+            hidden: vec![16],
+            critic_hidden: vec![16],
+            d_model: 8,
+            heads: 2,
+            critic_warmup_updates: 50,
+            ..MappoConfig::default()
+        };
+        let setup = hil_sim::episode::Setup::new(
+            hil_sim::map::load("cross4").unwrap(),
+            hil_sim::config::SimConfig::default(),
+        );
+        let mut envs = vec![Env::new(&setup, 1).unwrap(), Env::new(&setup, 1).unwrap()];
+        // A threshold that any critic meets: the actors start at the second update.
+        let mut l = Learner::new(
+            MappoConfig {
+                critic_warmup_explained_variance: Some(-1e9),
+                ..cfg.clone()
+            },
+            None,
+            2,
+        );
+        let ro = l.collect(&mut envs, 0);
+        assert!(!l.update(&ro, 0.0).actors_trained);
+        assert!(l.update(&ro, 0.0).actors_trained);
+        // One no critic meets: warm-up for all of critic_warmup_updates.
+        let mut l = Learner::new(
+            MappoConfig {
+                critic_warmup_explained_variance: Some(1.0),
+                critic_warmup_updates: 2,
+                ..cfg
+            },
+            None,
+            2,
+        );
+        assert!(!l.update(&ro, 0.0).actors_trained);
+        assert!(!l.update(&ro, 0.0).actors_trained);
+        assert!(l.update(&ro, 0.0).actors_trained);
+    }
+
+    #[test]
+    fn an_update_reports_how_far_it_moved_each_tensor() {
+        let cfg = MappoConfig {
+            hidden: vec![16],
+            critic_hidden: vec![16],
+            d_model: 8,
+            heads: 2,
+            critic_warmup_updates: 0,
+            final_log_std: None,
+            ..MappoConfig::default()
+        };
+        let setup = hil_sim::episode::Setup::new(
+            hil_sim::map::load("cross4").unwrap(),
+            hil_sim::config::SimConfig::default(),
+        );
+        let mut envs = vec![Env::new(&setup, 1).unwrap()];
+        let mut l = Learner::new(cfg, None, 2);
+        let ro = l.collect(&mut envs, 0);
+        // The actor of the episode's CAV.
+        let role = ro[0].transitions[0].role;
+        let before = l.actors[role].params.data.clone();
+        let st = l.update(&ro, 0.0);
+        let straight: Vec<&TensorChange> = st
+            .tensors
+            .iter()
+            .filter(|t| t.actor == Role::ALL[role].name())
+            .collect();
+        // Every tensor of the weight file, then log σ.
+        let file = l.actors[role].export(Role::Straight);
+        assert_eq!(straight.len(), file.tensors.len() + 1);
+        for (t, f) in straight.iter().zip(&file.tensors) {
+            assert_eq!(t.tensor, f.name.as_str());
+        }
+        assert_eq!(straight.last().unwrap().tensor, "log_std");
+        // Each tensor's change, recomputed from the parameters.
+        let after = &l.actors[role].params.data;
+        let mut at = 0;
+        for (t, f) in straight.iter().zip(&file.tensors) {
+            let n = f.data.len();
+            let want = rms((at..at + n).map(|i| f64::from(after[i]) - f64::from(before[i])));
+            assert!(close(t.rms_change, want, 1e-12), "{}", t.tensor);
+            at += n;
+        }
+        // The update trained: the head moved, and the zero-initialised output projection left 0.
+        let of = |name: &str| straight.iter().find(|t| t.tensor == name).unwrap();
+        assert!(of("head.weight").rms_change > 0.0);
+        assert!(of("attn.out.weight").rms_change > 0.0);
+        assert!(st.critic_rms_change > 0.0);
+    }
+
+    #[test]
     fn value_norm_tracks_the_returns_seen() {
         let mut n = ValueNorm::new(true);
         n.update(&[1.0, 2.0, 3.0]);
@@ -2009,7 +2456,13 @@ mod tests {
     #[test]
     fn bad_configurations_are_named() {
         type Spoil = fn(&mut MappoConfig);
-        let cases: [(&str, Spoil); 9] = [
+        let cases: [(&str, Spoil); 13] = [
+            ("critic_warmup_explained_variance", |c| {
+                c.critic_warmup_explained_variance = Some(f64::NAN)
+            }),
+            ("huber_delta", |c| c.huber_delta = 0.0),
+            ("value_clip", |c| c.value_clip = Some(-0.2)),
+            ("value_clip", |c| c.value_clip = Some(f64::INFINITY)),
             ("episodes", |c| c.episodes = 0),
             ("gamma", |c| c.gamma = 1.5),
             ("clip", |c| c.clip = 0.0),

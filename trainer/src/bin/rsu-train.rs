@@ -522,13 +522,17 @@ fn write_online_log(out: &Path, rows: &[OnlineRow]) -> anyhow::Result<()> {
     let p = out.join("online.csv");
     std::fs::write(&p, csv).with_context(|| format!("cannot write {}", p.display()))?;
     type Metric = (&'static str, fn(&OnlineRow) -> f64);
-    let metrics: [Metric; 6] = [
+    let metrics: [Metric; 8] = [
         ("episode reward per CAV", |r| r.reward),
         ("success rate", |r| r.success_rate),
         ("critic loss", |r| r.stats.critic_loss),
         ("actor loss", |r| r.stats.actor_loss),
         ("entropy", |r| r.stats.entropy),
         ("approx. KL", |r| r.stats.approx_kl),
+        ("explained variance of the returns", |r| {
+            r.stats.explained_variance.max(-1.0)
+        }),
+        ("clip fraction", |r| r.stats.clip_frac),
     ];
     let points: Vec<Vec<(f64, f64)>> = metrics
         .iter()
@@ -589,6 +593,101 @@ fn write_online_log(out: &Path, rows: &[OnlineRow]) -> anyhow::Result<()> {
     let p = out.join("online.svg");
     std::fs::write(&p, plot::svg("Online stage: MAPPO", &panels, 2))
         .with_context(|| format!("cannot write {}", p.display()))?;
+    write_tensor_log(out, rows)
+}
+
+/// The tensors actors' plotted in `tensors.svg`: the trunk, the head and the attention branch.
+const PLOTTED_TENSORS: [&str; 6] = [
+    "trunk.0.weight",
+    "trunk.1.weight",
+    "head.weight",
+    "embed.veh.weight",
+    "attn.v.weight",
+    "attn.out.weight",
+];
+
+/// `tensors.csv` (per update, actor and tensor: the RMS change and the RMS after it) and
+/// `tensors.svg` (log10 of the RMS change per update of the main tensors, a panel per actor, and
+/// the critic's), so a tensor that does not train shows.
+fn write_tensor_log(out: &Path, rows: &[OnlineRow]) -> anyhow::Result<()> {
+    let mut csv = String::from("update,episodes,actor,tensor,rms_change,rms\n");
+    for r in rows {
+        for t in &r.stats.tensors {
+            csv.push_str(&format!(
+                "{},{},{},{},{:.6e},{:.6e}\n",
+                r.update, r.episodes, t.actor, t.tensor, t.rms_change, t.rms
+            ));
+        }
+    }
+    let p = out.join("tensors.csv");
+    std::fs::write(&p, csv).with_context(|| format!("cannot write {}", p.display()))?;
+    let log = |x: f64| if x > 0.0 { x.log10() } else { f64::NAN };
+    let mut actors: Vec<&str> = Vec::new();
+    for t in rows.iter().flat_map(|r| &r.stats.tensors) {
+        if !actors.contains(&t.actor.as_str()) {
+            actors.push(&t.actor);
+        }
+    }
+    let curves: Vec<Vec<Vec<(f64, f64)>>> = actors
+        .iter()
+        .map(|&a| {
+            PLOTTED_TENSORS
+                .iter()
+                .map(|&name| {
+                    rows.iter()
+                        .filter(|r| r.stats.actors_trained)
+                        .filter_map(|r| {
+                            let t = r
+                                .stats
+                                .tensors
+                                .iter()
+                                .find(|t| t.actor == a && t.tensor == name)?;
+                            Some((r.episodes as f64, log(t.rms_change)))
+                        })
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+    let critic: Vec<(f64, f64)> = rows
+        .iter()
+        .map(|r| (r.episodes as f64, log(r.stats.critic_rms_change)))
+        .collect();
+    let titles: Vec<String> = actors
+        .iter()
+        .map(|a| format!("{a} actor: log10 RMS change per update"))
+        .collect();
+    let mut panels: Vec<plot::Panel<'_>> = curves
+        .iter()
+        .zip(&titles)
+        .map(|(per, title)| plot::Panel {
+            title,
+            x_label: "training episodes",
+            series: PLOTTED_TENSORS
+                .iter()
+                .zip(per)
+                .map(|(&name, pts)| plot::Series { name, points: pts })
+                .collect(),
+        })
+        .collect();
+    panels.push(plot::Panel {
+        title: "critic: log10 RMS change per update",
+        x_label: "training episodes",
+        series: vec![plot::Series {
+            name: "all parameters",
+            points: &critic,
+        }],
+    });
+    let p = out.join("tensors.svg");
+    std::fs::write(
+        &p,
+        plot::svg(
+            "Online stage: how far each update moved each tensor",
+            &panels,
+            2,
+        ),
+    )
+    .with_context(|| format!("cannot write {}", p.display()))?;
     Ok(())
 }
 
