@@ -246,13 +246,18 @@ pub struct MappoConfig {
     /// hashed and do not repeat them).
     pub eval_episodes: usize,
     /// Model selection: before the first update, every this many updates and after the last,
-    /// the exported policies are scored on the deployed code path (the runtime in-process with
-    /// its safety filter, as `rsu-train eval`) over validation episodes (seeds from
+    /// the exported policies are scored on the deployed code path (the runtime in-process, as
+    /// `rsu-train eval`, with or without its safety filter: `select_filter`) over validation
+    /// episodes (seeds from
     /// [`SELECT_SEED0`], disjoint from evaluation's and training's). The initial actors are kept
     /// first; later ones replace the kept ones when their score beats it by the `select_z`
     /// margin, and the run ends with the kept actors — so fine-tuning that does not help leaves
     /// the pre-trained policy. 0: off, the run ends with the last actors.
     pub select_every: usize,
+    /// Score the policies for model selection with the runtime's safety filter on (`true`) or
+    /// alone (`false`, the default: issue 23 asks the policy to drive by itself, and a score
+    /// with the filter prefers actors the filter rescues).
+    pub select_filter: bool,
     /// Validation episodes per CAV count of the curriculum in each score; the score is the
     /// success rate on the first map with its full traffic, averaged over those counts.
     pub select_episodes: usize,
@@ -342,6 +347,7 @@ impl Default for MappoConfig {
             eval_every: 2,
             eval_episodes: 64,
             select_every: 8,
+            select_filter: false,
             select_episodes: 100,
             select_z: 1.645,
         }
@@ -1379,6 +1385,12 @@ pub struct UpdateStats {
     pub std: f64,
     /// The actors were updated (false during the critic's warm-up).
     pub actors_trained: bool,
+    /// Gradient steps of the actors in this update (minibatches, 0 during the warm-up).
+    pub actor_steps: usize,
+    /// The actors' learning rate in this update (after the decay).
+    pub actor_lr: f64,
+    /// Gradient steps of the critic.
+    pub critic_steps: usize,
     /// Per actor tensor, how much the update moved it (the attention branch's included), so
     /// that a tensor that does not train shows.
     pub tensors: Vec<TensorChange>,
@@ -1709,6 +1721,9 @@ impl Learner {
                 batches += 1;
             }
         }
+        acc.critic_steps = batches;
+        acc.actor_steps = if train_actors { batches } else { 0 };
+        acc.actor_lr = cfg.actor_lr * keep;
         let b = batches.max(1) as f64;
         acc.critic_loss /= b;
         acc.actor_loss /= b;

@@ -78,17 +78,56 @@ pub struct OnlineRow {
     pub update_s: f64,
 }
 
+/// What an online run spent: its training budget, for comparison with common practice (e.g.
+/// CleanRL's continuous PPO sums a learning rate of ≈ 23 over its 1 M steps).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Budget {
+    /// Agent-steps (one CAV's transition each) collected.
+    pub agent_steps: usize,
+    /// The actors' gradient steps (per minibatch; the actors of all roles step together).
+    pub actor_gradient_steps: usize,
+    /// The critic's gradient steps.
+    pub critic_gradient_steps: usize,
+    /// Σ over the actors' gradient steps of the learning rate of that step.
+    pub summed_actor_lr: f64,
+    /// Seconds of rollouts, and agent-steps per second in them.
+    pub rollout_s: f64,
+    /// Agent-steps collected per second of rollouts.
+    pub rollout_agent_steps_per_s: f64,
+    /// Seconds of updates.
+    pub update_s: f64,
+    /// Agent-steps learned from per second of updates (each is used `epochs` times).
+    pub update_agent_steps_per_s: f64,
+}
+
+/// The budget of the run whose log rows are `rows`.
+pub fn budget(rows: &[OnlineRow]) -> Budget {
+    let mut b = Budget::default();
+    for r in rows {
+        b.agent_steps += r.stats.transitions;
+        b.actor_gradient_steps += r.stats.actor_steps;
+        b.critic_gradient_steps += r.stats.critic_steps;
+        b.summed_actor_lr += r.stats.actor_lr * r.stats.actor_steps as f64;
+        b.rollout_s += r.rollout_s;
+        b.update_s += r.update_s;
+    }
+    let per = |n: usize, s: f64| if s > 0.0 { n as f64 / s } else { 0.0 };
+    b.rollout_agent_steps_per_s = per(b.agent_steps, b.rollout_s);
+    b.update_agent_steps_per_s = per(b.agent_steps, b.update_s);
+    b
+}
+
 /// The CSV header of [`OnlineRow::csv`].
 pub const ONLINE_COLUMNS: &str = "update,episodes,map,cavs,batch_episodes,reward,success_rate,\
 collisions,off_road,timeouts,transitions,actor_loss,critic_loss,explained_variance,entropy,approx_kl,clip_frac,std,\
-actors_trained,eval_success_rate,eval_reward,select_score,rollout_s,update_s";
+actors_trained,actor_steps,actor_lr,eval_success_rate,eval_reward,select_score,rollout_s,update_s";
 
 impl OnlineRow {
     /// The row as CSV (the map name quoted).
     pub fn csv(&self) -> String {
         let s = &self.stats;
         format!(
-            "{},{},\"{}\",{},{},{:.6},{:.4},{},{},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.4},{:.5},{},{},{},{},{:.3},{:.3}",
+            "{},{},\"{}\",{},{},{:.6},{:.4},{},{},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.4},{:.5},{},{},{:.3e},{},{},{},{:.3},{:.3}",
             self.update,
             self.episodes,
             self.map.replace('"', "'"),
@@ -108,6 +147,8 @@ impl OnlineRow {
             s.clip_frac,
             s.std,
             s.actors_trained,
+            s.actor_steps,
+            s.actor_lr,
             self.eval_success_rate.map_or(String::new(), |x| format!("{x:.4}")),
             self.eval_reward.map_or(String::new(), |x| format!("{x:.6}")),
             self.select_score.map_or(String::new(), |x| format!("{x:.4}")),
@@ -175,15 +216,17 @@ pub fn beats(new: f64, best: f64, episodes: usize, z: f64) -> bool {
 }
 
 /// The model-selection score of `learner` ([`MappoConfig::select_every`]): the success rate
-/// of its exported policies on the deployed code path — the runtime in-process with its safety
-/// filter, as `rsu-train eval` runs them — over `select_episodes` seeds from
+/// of its exported policies on the deployed code path — the runtime in-process, as `rsu-train
+/// eval` runs them, with its safety filter if [`MappoConfig::select_filter`] — over `select_episodes` seeds from
 /// [`crate::mappo::SELECT_SEED0`] per CAV count in `counts`, averaged over the counts, on the
 /// configured threads (the score does not depend on how the seeds are split).
 fn select_score(learner: &Learner, setup: &Setup, counts: &[usize]) -> anyhow::Result<f64> {
     let files = learner.export();
     let make = || -> anyhow::Result<Box<dyn hil_sim::controllers::Controller + Send>> {
         Ok(Box::new(hil_sim::sil::InProcess::from_files(
-            &setup.map, &files, true,
+            &setup.map,
+            &files,
+            learner.cfg.select_filter,
         )?))
     };
     let n = learner.cfg.select_episodes as u64;

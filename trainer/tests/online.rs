@@ -84,6 +84,41 @@ fn runs_repeat_byte_for_byte_and_do_not_depend_on_the_thread_count() {
 }
 
 #[test]
+fn the_budget_counts_steps_and_sums_the_learning_rate() {
+    let cfg = tiny(16, 2);
+    let mut rows: Vec<OnlineRow> = Vec::new();
+    online::run(&cfg, None, 3, |_, r| {
+        rows.push(r.clone());
+        Ok(())
+    })
+    .unwrap();
+    let b = online::budget(&rows);
+    let m = &cfg.mappo;
+    assert_eq!(rows.len(), 4, "16 episodes, 4 per update");
+    let n: Vec<usize> = rows.iter().map(|r| r.stats.transitions).collect();
+    assert_eq!(b.agent_steps, n.iter().sum::<usize>());
+    // Every update steps the critic once per minibatch and epoch; the actors too, after the
+    // one update of warm-up; the rate decays linearly with the episodes done before it.
+    let per = |n: usize| m.epochs * n.div_ceil(m.minibatch);
+    assert_eq!(
+        b.critic_gradient_steps,
+        n.iter().map(|&k| per(k)).sum::<usize>()
+    );
+    assert_eq!(
+        b.actor_gradient_steps,
+        n[1..].iter().map(|&k| per(k)).sum::<usize>()
+    );
+    let lr: f64 = (1..4)
+        .map(|u| m.actor_lr * (1.0 - (4 * u) as f64 / 16.0) * per(n[u]) as f64)
+        .sum();
+    assert!(
+        (b.summed_actor_lr - lr).abs() < 1e-12 * lr.max(1.0),
+        "{b:?}"
+    );
+    assert!(b.rollout_agent_steps_per_s > 0.0 && b.update_agent_steps_per_s > 0.0);
+}
+
+#[test]
 fn exported_policies_load_in_the_runtime_and_keep_their_roles() {
     let learner = online::run(&tiny(8, 2), None, 1, |_, _| Ok(())).unwrap();
     for (file, role) in learner
@@ -167,6 +202,9 @@ fn model_selection_returns_the_best_scored_actors() {
     cfg.mappo.select_episodes = 32;
     // Any higher score wins here (the margin has its own test above).
     cfg.mappo.select_z = 0.0;
+    // Scored with the filter, as re-scored below (the score without it is the same code with
+    // `safety` false).
+    cfg.mappo.select_filter = true;
     // A start that accelerates too little: the deployed CAVs time out. (A steering offset, as the
     // learning test's, no longer moves the deployed score: the safety filter's lane guard
     // corrects it.)

@@ -776,6 +776,7 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
         "last_tenth_episodes": tail_eps,
         "last_tenth_success_rate": tail_success,
         "selected": learner.selected,
+        "budget": trainer::online::budget(&rows),
         "seconds_total": offline::seconds_since(started),
     });
     let json = serde_json::to_string_pretty(&summary)?;
