@@ -1,7 +1,7 @@
 //! Sensors: the RSU's bird's-eye view (no blind spots, some noise) and each vehicle's onboard
 //! view (range, field of view, and line-of-sight occlusion by buildings and other vehicles).
 //!
-//! **BEV** ([`Bev::frame`]): every road user within `bev.range_m` of the junction centre is
+//! **BEV** ([`Bev::frame`]; one road user: [`detect`]): every road user within `bev.range_m` of the junction centre is
 //! detected with probability `bev.detection_prob` per frame (CAVs always: their V2I self-report is
 //! fused with the detection), with Gaussian noise on position, heading and velocity; a Poisson
 //! number of false detections (class unknown, standing still) appears on the roads near the
@@ -16,6 +16,7 @@
 use runtime::rng::Rng;
 use runtime::wire::{BevFrame, BevObject, CavReport, ObjectClass};
 
+use crate::config::BevConfig;
 use crate::geom::{self, Obb, P2};
 use crate::record::AgentKind;
 use crate::world::{World, PED_HALF_M};
@@ -140,75 +141,19 @@ impl Bev {
         let mut objs: Vec<(f64, BevObject)> =
             Vec::with_capacity(world.vehicles.len() + world.peds.len() + 2);
         let r = &mut self.rng;
-        let mut noisy = |id: u32,
-                         class: ObjectClass,
-                         pos: P2,
-                         heading: f64,
-                         vel: P2,
-                         l: f64,
-                         w: f64,
-                         always: bool| {
-            let d = geom::dist(pos, c);
-            if d > cfg.range_m {
-                return;
+        let mut sense = |truth: Perceived, always: bool| {
+            if let Some(o) = detect(cfg, c, &truth, always, r) {
+                objs.push((geom::dist(truth.pos, c), o));
             }
-            let detected = r.uniform() < cfg.detection_prob;
-            if !(always || detected) {
-                return;
-            }
-            let o = BevObject {
-                id,
-                class: class as u8,
-                reserved: [0; 3],
-                x: (pos[0] + cfg.pos_noise_m * r.normal()) as f32,
-                y: (pos[1] + cfg.pos_noise_m * r.normal()) as f32,
-                heading: geom::wrap(heading + cfg.heading_noise_rad * r.normal()) as f32,
-                vx: (vel[0] + cfg.vel_noise_mps * r.normal()) as f32,
-                vy: (vel[1] + cfg.vel_noise_mps * r.normal()) as f32,
-                length: l as f32,
-                width: w as f32,
-                pos_std: cfg.pos_noise_m as f32,
-                quality: 0.9,
-            };
-            objs.push((d, o));
         };
         for v in &world.vehicles {
-            let always = cav_ids.contains(&v.id);
-            noisy(
-                v.id,
-                class_of(v.kind),
-                v.k.pos,
-                v.k.heading,
-                v.velocity(),
-                v.params.length,
-                v.params.width,
-                always,
-            );
+            sense(Perceived::of_vehicle(v), cav_ids.contains(&v.id));
         }
         for &(id, car) in &world.parked {
-            let (l, w) = (2.0 * car.hl, 2.0 * car.hw);
-            noisy(
-                id,
-                ObjectClass::Car,
-                car.c,
-                car.heading,
-                [0.0, 0.0],
-                l,
-                w,
-                false,
-            );
+            sense(Perceived::of_parked(id, &car), false);
         }
         for p in &world.peds {
-            noisy(
-                p.id,
-                ObjectClass::Pedestrian,
-                p.pos,
-                p.heading,
-                p.velocity(),
-                2.0 * PED_HALF_M,
-                2.0 * PED_HALF_M,
-                false,
-            );
+            sense(Perceived::of_pedestrian(p), false);
         }
         // False detections: Poisson count by inversion, placed on a random lane near the junction.
         let lambda = cfg.false_positives_per_frame;
@@ -266,6 +211,44 @@ impl Bev {
             let _ = out.push_cav(*rep);
         }
     }
+}
+
+/// What the BEV sensor makes of one road user, `truth` (as it truly is), with draws from `rng`:
+/// `None` if it is farther than `cfg.range_m` from the junction centre `centre` or missed
+/// (probability `1 − cfg.detection_prob`, never when `always`: a CAV, whose V2I self-report is
+/// fused with the detection); otherwise its box with Gaussian noise on position, heading and
+/// velocity. A road user within range takes one uniform draw, and five normal draws when it is
+/// in the frame. [`Bev::frame`] senses every road user of the world with this function, and the
+/// trainer senses recorded road users with it (`trainer::frames::sense`): one BEV model.
+pub fn detect(
+    cfg: &BevConfig,
+    centre: P2,
+    truth: &Perceived,
+    always: bool,
+    rng: &mut Rng,
+) -> Option<BevObject> {
+    if geom::dist(truth.pos, centre) > cfg.range_m {
+        return None;
+    }
+    let detected = rng.uniform() < cfg.detection_prob;
+    if !(always || detected) {
+        return None;
+    }
+    let (pos, vel) = (truth.pos, truth.vel);
+    Some(BevObject {
+        id: truth.id,
+        class: truth.class as u8,
+        reserved: [0; 3],
+        x: (pos[0] + cfg.pos_noise_m * rng.normal()) as f32,
+        y: (pos[1] + cfg.pos_noise_m * rng.normal()) as f32,
+        heading: geom::wrap(truth.heading + cfg.heading_noise_rad * rng.normal()) as f32,
+        vx: (vel[0] + cfg.vel_noise_mps * rng.normal()) as f32,
+        vy: (vel[1] + cfg.vel_noise_mps * rng.normal()) as f32,
+        length: truth.length as f32,
+        width: truth.width as f32,
+        pos_std: cfg.pos_noise_m as f32,
+        quality: 0.9,
+    })
 }
 
 /// Whether the sight line `a–b` is blocked by a building or by a vehicle other than those with

@@ -11,6 +11,13 @@ use crate::config::SimConfig;
 use crate::episode::sub_seed;
 use crate::world::World;
 
+/// Whole steps of `dt` s that a message with latency `latency_s` s takes: the latency rounded
+/// up (a message sent at step `k` arrives at step `k + latency_steps`). The channel's rule, also
+/// used by the trainer to delay the offline self-report as the uplink does.
+pub fn latency_steps(latency_s: f64, dt: f64) -> u64 {
+    (latency_s / dt - 1e-9).ceil().max(0.0) as u64
+}
+
 /// One direction of the channel.
 #[derive(Clone, Debug)]
 pub struct Channel<T> {
@@ -29,7 +36,7 @@ impl<T: Clone> Channel<T> {
     /// and its own random stream.
     pub fn new(latency_s: f64, dt: f64, loss: f64, seed: u64) -> Channel<T> {
         Channel {
-            latency_steps: (latency_s / dt - 1e-9).ceil().max(0.0) as u64,
+            latency_steps: latency_steps(latency_s, dt),
             loss,
             queue: VecDeque::new(),
             rng: Rng::new(seed),

@@ -13,7 +13,15 @@
 //!   [`MAX_OBJECTS`] (the nearest to `centre` kept), class from inD's, box from the track's size
 //!   (inD gives 0 × 0 for pedestrians and cyclists: [`VRU_EXTENT_M`] then), position noise 0 and
 //!   quality 1 (recorded data is taken as ground truth).
+//! - **The RSU's sensor** ([`sense`], issue 23): a recorded frame as the deployed BEV would give
+//!   it, through hil_sim's sensor model itself ([`hil_sim::sensors::detect`], the function the
+//!   plant's frames come from): road users beyond its range left out, misses, and Gaussian
+//!   noise on position, heading and velocity, all seeded. Not modelled: false detections
+//!   (placing one needs hil_sim's lane map, which the offline stage does not have).
 
+use hil_sim::config::BevConfig;
+use hil_sim::sensors::{self, Perceived};
+use runtime::rng::Rng;
 use runtime::wire::{BevFrame, BevObject, ObjectClass, MAX_OBJECTS};
 use weights::Role;
 
@@ -179,6 +187,25 @@ pub fn bev_frames(rec: &IndRecording, dt: f64, map_id: u32, centre: [f64; 2]) ->
         frames.push(f);
     }
     frames
+}
+
+/// `frame` (recorded road users as they were) as the RSU's BEV sensor with parameters `cfg`
+/// gives it, the junction centre at `centre`: every object, in frame order, through
+/// [`hil_sim::sensors::detect`] with draws from a generator seeded with `seed`; object `cav`
+/// (the ego, a CAV: its self-report is fused with the detection) is never missed. The header
+/// and the CAV reports are kept; false detections are not added (module docs).
+pub fn sense(frame: &BevFrame, cfg: &BevConfig, centre: [f64; 2], cav: u32, seed: u64) -> BevFrame {
+    let mut rng = Rng::new(seed);
+    let mut out = *frame;
+    out.object_count = 0;
+    for o in frame.objects() {
+        let truth = Perceived::from_bev(o);
+        if let Some(seen) = sensors::detect(cfg, centre, &truth, o.id == cav, &mut rng) {
+            // At most as many objects as the frame had.
+            let _ = out.push_object(seen);
+        }
+    }
+    out
 }
 
 #[cfg(test)]

@@ -16,6 +16,13 @@
 //! ahead or behind, and blended back) and `data.restarts` restart copies ([`scenes::restart`]:
 //! standing still where the driver was moving, then setting off).
 //!
+//! **Observations as deployed** (issue 23). Every observation is what the deployed RSU would
+//! build for the scene's vehicle as a CAV ([`scenes::ObsModel`]): by default its steering angle
+//! is the V2I self-report, one uplink latency old (`data.steering`, `data.report_latency_ms`),
+//! and its frame has been through hil_sim's BEV sensor model (`data.bev`). The test
+//! `trainer/tests/obs_parity.rs` holds this to the plant's deployed observations, element by
+//! element.
+//!
 //! **Validation split.** With two or more recordings, the last `⌈val_fraction · n⌉` of them (by
 //! id) are held out whole; with one recording, the scenes that start last (the final
 //! `val_fraction` of them) are. Validation transitions give the logged validation metrics;
@@ -44,13 +51,14 @@ use runtime::wire::BevFrame;
 use serde::Serialize;
 use weights::{Role, WeightFile};
 
+use hil_sim::config::BevConfig;
 use hil_sim::reward::RewardWeights;
 
 use crate::cql::{Actor, Batch, Cql, CqlConfig, Losses};
 use crate::frames;
 use crate::ind;
-use crate::scenes::{self, ReplayOutcome, Scene, Skipped};
-use crate::transitions::ActionLimits;
+use crate::scenes::{self, ObsModel, ReplayOutcome, Scene, Skipped};
+use crate::transitions::{ActionLimits, SteeringPhase};
 
 /// The step of the offline data, s (the RSU's 10 Hz).
 pub const DT: f64 = 0.1;
@@ -142,6 +150,26 @@ pub struct DataConfig {
     /// 1,000 seeds: 27.6 and 33.5 % failures with 109 and 185 off the road, against 27.2 and
     /// 16.7 % with 74 and 28 without them; README, "The offline stage").
     pub restarts: usize,
+    /// Which steering angle an observation carries (issue 23): `"report"`, the default, what
+    /// the deployed RSU holds — the CAV's V2I self-report, `report_latency_ms` old, the angle
+    /// of the state that many steps back, solved exactly from the plant's bicycle; or `"next"`,
+    /// the offline stage before issue 23 — the angle estimated from the heading change to the
+    /// next step, which is the next state's (two steps fresher than the deployed report at 50
+    /// ms). The actions are estimated the same way with either. The effect on a trained policy
+    /// has not been measured yet.
+    pub steering: SteeringPhase,
+    /// Uplink latency of the self-report, ms, rounded up to whole steps as hil_sim's V2I
+    /// channel does (its `v2i.uplink_latency_ms`; default 50, one step). Message loss (hil_sim's
+    /// `v2i.loss`) is not modelled offline.
+    pub report_latency_ms: f64,
+    /// The RSU's BEV sensor model every observation's frame goes through (issue 23;
+    /// [`frames::sense`], which calls hil_sim's own): parameters as hil_sim's `bev` config —
+    /// range, detection probability, noise — with draws seeded by the run's seed. Default:
+    /// hil_sim's defaults except `false_positives_per_frame`, which must be 0 (false
+    /// detections are not modelled offline). `null`: the recorded frames as they are, every
+    /// road user exact (the offline stage before issue 23). The effect on a trained policy has
+    /// not been measured yet.
+    pub bev: Option<BevConfig>,
 }
 
 /// Least recorded speed at the step a restart copy starts from, m/s.
@@ -162,6 +190,12 @@ impl Default for DataConfig {
             speed_mps: 5.0,
             speed_blend_s: 6.0,
             restarts: 0,
+            steering: SteeringPhase::Report,
+            report_latency_ms: 50.0,
+            bev: Some(BevConfig {
+                false_positives_per_frame: 0.0,
+                ..BevConfig::default()
+            }),
         }
     }
 }
@@ -203,7 +237,50 @@ impl DataConfig {
         if !(self.speed_blend_s.is_finite() && (1.0..=20.0).contains(&self.speed_blend_s)) {
             return bad("data.speed_blend_s", "must be in [1, 20]");
         }
+        if !(self.report_latency_ms.is_finite() && (0.0..=1000.0).contains(&self.report_latency_ms))
+        {
+            return bad("data.report_latency_ms", "must be in [0, 1000]");
+        }
+        if let Some(b) = &self.bev {
+            let non_negative = |x: f64| x.is_finite() && x >= 0.0;
+            if !(b.range_m.is_finite() && b.range_m > 0.0) {
+                return bad("data.bev.range_m", "must be positive");
+            }
+            if !(0.0..=1.0).contains(&b.detection_prob) {
+                return bad("data.bev.detection_prob", "must be in [0, 1]");
+            }
+            if !non_negative(b.pos_noise_m) {
+                return bad("data.bev.pos_noise_m", "must be finite and at least 0");
+            }
+            if !non_negative(b.heading_noise_rad) {
+                return bad(
+                    "data.bev.heading_noise_rad",
+                    "must be finite and at least 0",
+                );
+            }
+            if !non_negative(b.vel_noise_mps) {
+                return bad("data.bev.vel_noise_mps", "must be finite and at least 0");
+            }
+            if b.false_positives_per_frame != 0.0 {
+                return bad(
+                    "data.bev.false_positives_per_frame",
+                    "must be 0 (false detections are not modelled offline)",
+                );
+            }
+        }
         Ok(())
+    }
+
+    /// How the scenes' observations are made ([`scenes::ObsModel`]) on a junction centred at
+    /// `centre`, the BEV's draws seeded from `seed`.
+    pub fn obs_model(&self, centre: [f64; 2], seed: u64) -> ObsModel {
+        ObsModel {
+            steering: self.steering,
+            report_delay: hil_sim::v2i::latency_steps(self.report_latency_ms / 1e3, DT) as usize,
+            bev: self.bev.clone(),
+            centre,
+            seed: hil_sim::episode::sub_seed(seed, 0xbe5e),
+        }
     }
 }
 
@@ -347,6 +424,7 @@ pub fn load(
     cfg.validate()?;
     let val_fraction = cfg.val_fraction;
     let mut rng = Rng::new(seed ^ 0xda7a);
+    let model = cfg.obs_model(centre, seed);
     let ids = ind::recording_ids(dir).map_err(|source| OfflineError::List {
         dir: dir.display().to_string(),
         source,
@@ -379,7 +457,7 @@ pub fn load(
         let rec = ind::read_recording(dir, id)?;
         data.recorded_s += rec.meta.duration;
         let frames = frames::bev_frames(&rec, DT, map_id, centre);
-        let (mut list, skipped) = scenes::scenes_of(&rec, &frames, map, DT);
+        let (mut list, skipped) = scenes::scenes_of(&rec, &frames, map, DT, &model);
         data.skipped.add(&skipped);
         list.sort_by_key(|s| (s.first, s.track_id));
         let held_out_from = if n_val_recs > 0 {

@@ -46,19 +46,36 @@
 //!
 //! The recorded driver's return is the same loop with the ego's recorded states in place of the
 //! simulated ones ([`human_drive`]), so both returns come from one piece of code.
+//!
+//! # Observations as deployed ([`ObsModel`], issue 23)
+//!
+//! Every observation of a scene — for training, and in the log-replay — is what the deployed RSU
+//! would build for the ego as a CAV, given the scene's [`ObsModel`]:
+//!
+//! - **Steering**: with [`SteeringPhase::Report`], the angle of the CAV's V2I self-report the RSU
+//!   holds, `report_delay` steps old ([`EgoState::steer_report`]; in the log-replay, the
+//!   replayed ego's own angle that many steps back). Step 0 is then no earlier than
+//!   `report_delay` steps into the track, when the first report has arrived. With
+//!   [`SteeringPhase::Next`], the angle estimated from the heading change to the next step (the
+//!   offline stage before issue 23).
+//! - **BEV**: with `bev` set, the frame — the recorded road users, the ego's box replaced —
+//!   goes through the plant's BEV sensor model ([`frames::sense`]: range, misses, noise; the
+//!   ego, a CAV, never missed), seeded per recording, track and frame, so the same step always
+//!   gives the same observation. The rewards ([`step_info`]) are scored on the recorded frames.
 
 use runtime::geometry::{JunctionGeometry, RouteMap, RoutePath};
 use runtime::obs::Observation;
 use runtime::wire::{BevFrame, BevObject, ObjectClass};
 use weights::Role;
 
+use hil_sim::config::BevConfig;
 use hil_sim::geom::Obb;
 use hil_sim::reward::{self, CavStepInfo, RewardWeights};
 use hil_sim::vehicle::{Kinematics, VehicleParams};
 
 use crate::frames;
 use crate::ind::{IndRecording, TrackState};
-use crate::transitions::{self, observe, ActionLimits};
+use crate::transitions::{self, observe, ActionLimits, SteeringPhase};
 
 /// Time a replayed policy may take beyond the recorded driver's, s.
 pub const REPLAY_EXTRA_S: f64 = 20.0;
@@ -78,8 +95,65 @@ pub struct EgoState {
     pub speed: f64,
     /// Acceleration in the step that led here, m/s².
     pub accel: f64,
-    /// Front-wheel steering angle, rad.
+    /// Front-wheel steering angle, rad: estimated from the recorded headings, the state's own
+    /// with [`SteeringPhase::Report`], the next state's with [`SteeringPhase::Next`].
     pub steer: f64,
+    /// The steering angle the observation of this step carries, rad: the self-report the RSU
+    /// holds ([`ObsModel`]).
+    pub steer_report: f64,
+}
+
+/// How a scene's observations are made (module docs; `offline::DataConfig` chooses).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ObsModel {
+    /// Which steering angle an observation carries.
+    pub steering: SteeringPhase,
+    /// With [`SteeringPhase::Report`]: steps from a state to the observation that holds its
+    /// report (the uplink latency in whole steps, `hil_sim::v2i::latency_steps`).
+    pub report_delay: usize,
+    /// The BEV sensor model every observation's frame goes through, or `None`: the recorded
+    /// frame as it is (every road user, exact).
+    pub bev: Option<BevConfig>,
+    /// Junction centre, m (the BEV's range is measured from it).
+    pub centre: [f64; 2],
+    /// Seed of the BEV's draws.
+    pub seed: u64,
+}
+
+impl ObsModel {
+    /// The offline stage before issue 23: the next state's steering angle, recorded frames as
+    /// they are.
+    pub fn next_exact() -> ObsModel {
+        ObsModel {
+            steering: SteeringPhase::Next,
+            report_delay: 0,
+            bev: None,
+            centre: [0.0, 0.0],
+            seed: 0,
+        }
+    }
+
+    /// Steps from a state to the observation that carries its steering angle.
+    fn delay(&self) -> usize {
+        match self.steering {
+            SteeringPhase::Report => self.report_delay,
+            SteeringPhase::Next => 0,
+        }
+    }
+
+    /// `frame` as the RSU's sensor gives it with object `ego` a CAV, for recording `recording`
+    /// (unchanged without a BEV model).
+    fn sensed(&self, frame: &BevFrame, recording: u32, ego: u32) -> BevFrame {
+        match &self.bev {
+            None => *frame,
+            Some(cfg) => {
+                let seed = [u64::from(recording), u64::from(ego), frame.seq]
+                    .iter()
+                    .fold(self.seed, |s, &x| hil_sim::episode::sub_seed(s, x));
+                frames::sense(frame, cfg, self.centre, ego, seed)
+            }
+        }
+    }
 }
 
 /// One recorded vehicle's pass through the junction (module docs).
@@ -103,6 +177,8 @@ pub struct Scene {
     pub length: f64,
     /// Box width, m.
     pub width: f64,
+    /// How its observations are made.
+    pub obs: ObsModel,
 }
 
 impl Scene {
@@ -112,7 +188,8 @@ impl Scene {
     }
 
     /// The ego's observation at `state` in `frame` (its recorded box replaced by `state`'s,
-    /// the objects in `ignore` left out), as the RSU builds it; `None` if the builder refuses.
+    /// the objects in `ignore` left out), as the RSU builds it with the scene's [`ObsModel`];
+    /// `None` if the builder refuses.
     pub fn observe(
         &self,
         frame: &BevFrame,
@@ -127,7 +204,9 @@ impl Scene {
             (self.length, self.width),
             ignore,
         );
-        observe(&f, self.track_id, self.route, self.role, state.steer, map)
+        let f = self.obs.sensed(&f, self.recording, self.track_id);
+        let (route, role) = (self.route, self.role);
+        observe(&f, self.track_id, route, role, state.steer_report, map)
     }
 }
 
@@ -164,12 +243,13 @@ fn through(path: &RoutePath, pos: [f64; 2], length: f64) -> bool {
 }
 
 /// The scenes of one recording whose frames (from [`frames::bev_frames`] at `dt`) are
-/// `frames`, on the junction `map`.
+/// `frames`, on the junction `map`, observed with `model`.
 pub fn scenes_of(
     rec: &IndRecording,
     frames: &[BevFrame],
     map: &RouteMap,
     dt: f64,
+    model: &ObsModel,
 ) -> (Vec<Scene>, Skipped) {
     let mut out = Vec::new();
     let mut skipped = Skipped::default();
@@ -204,7 +284,8 @@ pub fn scenes_of(
             skipped.not_through += 1;
             continue;
         };
-        let (steer, actions) = transitions::estimate_actions(&states, dt, WHEELBASE_M, &limits);
+        let (next, actions) = transitions::estimate_actions(&states, dt, WHEELBASE_M, &limits);
+        let (steer, report) = steering(model, &states, next, dt);
         let frame_of = |i: usize| (series[i].0 - k0) as usize;
         let ego: Vec<EgoState> = (0..=end)
             .map(|i| {
@@ -215,13 +296,16 @@ pub fn scenes_of(
                     speed: s.vx.hypot(s.vy),
                     accel: if i > 0 { actions[i - 1][0] } else { 0.0 },
                     steer: steer[i],
+                    steer_report: report[i],
                 }
             })
             .collect();
-        // Step 0: the first whose observation builds.
-        let start = (0..end).find(|&i| {
+        // Step 0: the first whose observation builds, once the first report has arrived.
+        let id = track.meta.track_id;
+        let start = (model.delay().min(end)..end).find(|&i| {
             frames.get(frame_of(i)).is_some_and(|f| {
-                observe(f, track.meta.track_id, route, role, steer[i], map).is_some()
+                let f = model.sensed(f, rec.meta.recording_id, id);
+                observe(&f, id, route, role, report[i], map).is_some()
             })
         });
         let Some(start) = start else {
@@ -238,9 +322,28 @@ pub fn scenes_of(
             actions: actions[start..end].to_vec(),
             length,
             width,
+            obs: model.clone(),
         });
     }
     (out, skipped)
+}
+
+/// Every state's steering angle and the angle its observation carries, under `model`, for a
+/// track whose [`transitions::estimate_actions`] angles are `next`.
+fn steering(
+    model: &ObsModel,
+    states: &[TrackState],
+    next: Vec<f64>,
+    dt: f64,
+) -> (Vec<f64>, Vec<f64>) {
+    match model.steering {
+        SteeringPhase::Next => (next.clone(), next),
+        SteeringPhase::Report => {
+            let own = transitions::steering_angles(states, dt, WHEELBASE_M);
+            let report = transitions::reports(&own, model.report_delay);
+            (own, report)
+        }
+    }
 }
 
 /// `frame` with object `ego_id` replaced by a box at `ego` (or added, if the frame lacks it),
@@ -444,6 +547,8 @@ impl<P: FnMut(&Observation) -> [f64; 2]> Driver for Closed<P> {
             speed: k.speed,
             accel: k.accel,
             steer: k.steer,
+            // The rollout sets what the report holds.
+            steer_report: k.steer,
         }
     }
 }
@@ -472,6 +577,9 @@ fn rollout(
     };
     let mut ignore: Vec<u32> = Vec::new();
     let mut state = scene.states[0];
+    // The steering angle of every state driven so far: the self-reports on their way.
+    let delay = scene.obs.delay();
+    let mut driven = vec![state.steer];
     for k in 0..limit {
         let (Some(now), Some(next)) =
             (frames.get(scene.first + k), frames.get(scene.first + k + 1))
@@ -481,7 +589,17 @@ fn rollout(
         let o = scene
             .observe(now, &state, &ignore, map)
             .unwrap_or(Observation::ZERO);
-        let new = driver.next(k, &state, &o);
+        let mut new = driver.next(k, &state, &o);
+        driven.push(new.steer);
+        // The report the RSU holds at step k + 1: from the drive `delay` steps back, or, before
+        // the drive had started, the recording's.
+        new.steer_report = match (k + 1).checked_sub(delay) {
+            Some(j) => driven[j],
+            None => scene
+                .states
+                .get(k + 1)
+                .map_or(new.steer, |s| s.steer_report),
+        };
         let (mut info, contact) = step_info(
             now,
             next,
@@ -828,8 +946,10 @@ fn copy_along(
             }
         })
         .collect();
-    let (steer, actions) =
+    let (next, actions) =
         transitions::estimate_actions(&track, dt, WHEELBASE_M, &ActionLimits::default());
+    // A copy has no past of its own: the reports before its first state hold its first angle.
+    let (steer, report) = steering(&scene.obs, &track, next, dt);
     let states = track
         .iter()
         .enumerate()
@@ -843,6 +963,7 @@ fn copy_along(
                 all[k0].accel
             },
             steer: steer[i],
+            steer_report: report[i],
         })
         .collect();
     Scene {

@@ -6,13 +6,22 @@
 //!   rate `ω` from consecutive headings (held from the previous step below
 //!   [`MIN_STEER_SPEED`], where the yaw rate says nothing about the wheels); the steering rate
 //!   `(δ[k+1] − δ[k]) / dt`. Both are clipped to the policy's action limits.
+//! - **Steering angles and the self-report** ([`steering_angles`], [`reports`]; issue 23). The
+//!   plant (`hil_sim::vehicle::Kinematics::step`) sets the new steering angle first and turns
+//!   with it, and a recording holds the state after each step, so the heading change from step
+//!   `k` to `k + 1` shows the angle of state `k + 1`: [`estimate_actions`]'s `steer[k]` is the
+//!   next state's angle. The deployed RSU holds the CAV's V2I self-report, sent with the state's
+//!   own angle and one uplink latency `L` old when it arrives (`L = 1` step at hil_sim's 50 ms):
+//!   the angle of state `k − L`. [`steering_angles`] gives each state its own angle, the
+//!   plant's bicycle solved exactly for it from the heading change that led there; [`reports`]
+//!   delays them by `L`. Which one an offline observation carries is [`SteeringPhase`].
 //! - **Routes** ([`match_route`]): the route of a [`RouteMap`] whose centre line the track follows
 //!   most closely (mean distance over its samples, at most [`MAX_ROUTE_ERROR_M`], and clearly
 //!   better than the next, by [`ROUTE_AMBIGUITY_M`]). This needs the
 //!   junction's routes: hil_sim's maps give them; for real inD they would come from the
 //!   recording's own trajectories (not built yet).
 //! - **Observations** ([`observations`]): for one vehicle as the ego, its report added to each
-//!   step's [`BevFrame`] (route, role, estimated steering angle) and the observation built by
+//!   step's [`BevFrame`] (route, role, steering angle) and the observation built by
 //!   [`runtime::obs::build`] — the code the RSU runs.
 
 use runtime::geometry::{JunctionGeometry, RouteMap};
@@ -97,6 +106,68 @@ pub fn estimate_actions(
         })
         .collect();
     (steer, actions)
+}
+
+/// Which steering angle an offline observation carries (`offline::DataConfig::steering`;
+/// module docs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SteeringPhase {
+    /// What the deployed RSU holds at step `k`: the CAV's self-report, one uplink latency `L`
+    /// old — the angle of state `k − L` ([`steering_angles`] delayed by [`reports`]).
+    #[default]
+    Report,
+    /// The angle [`estimate_actions`] gives step `k`, from the heading change `k → k + 1`: that
+    /// of state `k + 1` (the offline stage before issue 23; `L + 1` steps fresher than the
+    /// deployed report).
+    Next,
+}
+
+/// The front-wheel angle at which hil_sim's kinematic bicycle (slip angle at the centre of
+/// gravity midway along the wheelbase `wheelbase`) turns at yaw rate `yaw_rate` at speed `v`:
+/// the plant's `ψ̇ = v sin β / l_r`, `β = atan(½ tan δ)`, solved for `δ`.
+fn bicycle_angle(yaw_rate: f64, v: f64, wheelbase: f64) -> f64 {
+    let sin_beta = (yaw_rate * (wheelbase / 2.0) / v).clamp(-1.0, 1.0);
+    (2.0 * sin_beta.asin().tan()).atan()
+}
+
+/// Every state's own front-wheel angle, rad: that of the step that led to it (the plant sets
+/// the angle, then turns with it), from the heading change and the mean speed over that step,
+/// with the plant's bicycle solved for the angle (exact for its vehicles). The first state has
+/// no step before it and takes the first step's angle; below [`MIN_STEER_SPEED`] the angle is
+/// held from the previous state (0 before the first estimate), as in [`estimate_actions`].
+pub fn steering_angles(states: &[TrackState], dt: f64, wheelbase: f64) -> Vec<f64> {
+    let n = states.len();
+    let speed = |s: &TrackState| s.vx.hypot(s.vy);
+    let mut out = vec![0.0; n];
+    for k in 0..n {
+        let (a, b) = if k > 0 {
+            (&states[k - 1], &states[k])
+        } else if n > 1 {
+            (&states[0], &states[1])
+        } else {
+            break;
+        };
+        let v = 0.5 * (speed(a) + speed(b));
+        out[k] = if v >= MIN_STEER_SPEED {
+            bicycle_angle(wrap(b.heading - a.heading) / dt, v, wheelbase)
+        } else if k > 0 {
+            out[k - 1]
+        } else {
+            0.0
+        };
+    }
+    out
+}
+
+/// The self-report the RSU holds at each step when the report of step `k` arrives `delay`
+/// steps later (`hil_sim::v2i::latency_steps` of the uplink latency): `angles[k − delay]`. The
+/// first `delay` steps have no report yet (a deployed CAV is not in the RSU's frame then) and
+/// get `angles[0]`; a scene starts after them.
+pub fn reports(angles: &[f64], delay: usize) -> Vec<f64> {
+    (0..angles.len())
+        .map(|k| angles[k.saturating_sub(delay)])
+        .collect()
 }
 
 /// The route `(entry, exit)` of `map` the track's positions follow most closely, with its mean
@@ -209,6 +280,95 @@ mod tests {
         assert!(steer.iter().all(|d| (d - want).abs() < 1e-3), "{steer:?}");
         assert!(act.iter().all(|a| a[0].abs() < 1e-9 && a[1].abs() < 1e-6));
         assert_eq!(act.len(), 49);
+    }
+
+    /// A car driven by hil_sim's plant through a steering-rate profile (turn in, hold, turn
+    /// out), sampled as a recording samples it (the state after each step), with the true
+    /// angle of every state.
+    fn plant_track(dt: f64) -> (Vec<TrackState>, Vec<f64>) {
+        let p = hil_sim::vehicle::VehicleParams::CAR;
+        let mut k = hil_sim::vehicle::Kinematics {
+            pos: [0.0, 0.0],
+            heading: 3.0,
+            speed: 8.0,
+            steer: 0.0,
+            accel: 0.0,
+            yaw_rate: 0.0,
+        };
+        let mut states = Vec::new();
+        let mut truth = Vec::new();
+        for step in 0..80 {
+            let rate = match step {
+                0..=9 => 0.4,
+                10..=29 => 0.0,
+                30..=49 => -0.3,
+                _ => 0.05,
+            };
+            let accel = if step < 40 { -1.0 } else { 1.5 };
+            k.step(&p, accel, rate, dt);
+            states.push(TrackState {
+                frame: step,
+                x: k.pos[0],
+                y: k.pos[1],
+                heading: k.heading,
+                vx: k.speed * k.heading.cos(),
+                vy: k.speed * k.heading.sin(),
+                ax: 0.0,
+                ay: 0.0,
+            });
+            truth.push(k.steer);
+        }
+        (states, truth)
+    }
+
+    #[test]
+    fn each_state_gets_its_own_angle_exactly_and_the_report_is_one_latency_old() {
+        let dt = 0.1;
+        let (states, truth) = plant_track(dt);
+        let own = steering_angles(&states, dt, 2.8);
+        let worst = (1..states.len())
+            .map(|k| (own[k] - truth[k]).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-9, "own angle off by {worst}");
+        // The first state has no step before it: the first step's angle.
+        assert_eq!(own[0], own[1]);
+        // The report held at step k is state k − L's angle; before L steps, the first angle.
+        let held = reports(&own, 1);
+        assert_eq!(held[0], own[0]);
+        assert!((1..own.len()).all(|k| held[k] == own[k - 1]));
+        assert_eq!(reports(&own, 0), own);
+        assert!((2..own.len()).all(|k| reports(&own, 2)[k] == own[k - 2]));
+    }
+
+    #[test]
+    fn the_next_phase_holds_the_next_states_angle() {
+        // What the offline stage carried before issue 23: estimate_actions' steer[k] follows
+        // the angle of state k + 1 (up to its rear-axle formula), not state k's.
+        let dt = 0.1;
+        let (states, truth) = plant_track(dt);
+        let (next, _) = estimate_actions(&states, dt, 2.8, &ActionLimits::default());
+        let err = |shift: usize| {
+            (1..states.len() - 2)
+                .map(|k| (next[k] - truth[k + shift]).abs())
+                .fold(0.0, f64::max)
+        };
+        let (same, ahead) = (err(0), err(1));
+        assert!(ahead < 0.01, "vs state k + 1: {ahead}");
+        assert!(same > 3.0 * ahead, "vs state k: {same}, vs k + 1: {ahead}");
+    }
+
+    #[test]
+    fn standing_holds_the_own_angle_and_a_single_state_gets_zero() {
+        let mut s = circle(10.0, 20.0, 8, 0.1);
+        for st in s.iter_mut().skip(4) {
+            (st.vx, st.vy) = (0.0, 0.0);
+        }
+        let own = steering_angles(&s, 0.1, 2.8);
+        // Step 3 → 4 averages 10 and 0 m/s: still estimated; from step 5 on, held.
+        assert!(own[5..].iter().all(|&d| d == own[4]), "{own:?}");
+        assert!(own[1] > 0.1);
+        assert_eq!(steering_angles(&s[..1], 0.1, 2.8), vec![0.0]);
+        assert!(steering_angles(&[], 0.1, 2.8).is_empty());
     }
 
     #[test]

@@ -29,7 +29,9 @@ fn recorded(secs: f64, seed: u64, name: &str, id: u32) -> Recorded {
     write_recording(&dir, id, &rec, &DatasetMeta::default()).unwrap();
     let r = ind::read_recording(&dir, id).unwrap();
     let frames = frames::bev_frames(&r, 0.1, map.id, [0.0, 0.0]);
-    let (scenes, skipped) = scenes::scenes_of(&r, &frames, &routes, 0.1);
+    // The offline stage's own observation model (the deployed self-report and BEV).
+    let model = trainer::offline::DataConfig::default().obs_model([0.0, 0.0], seed);
+    let (scenes, skipped) = scenes::scenes_of(&r, &frames, &routes, 0.1, &model);
     Recorded {
         truth,
         routes,

@@ -10,7 +10,10 @@
 //!   [--no-pretrain] [--no-attention] [--shared-actor]`: the online stage (MAPPO, see
 //!   `trainer::mappo`) from the offline actors in `--init`. Writes `left/straight/right.rsuw`,
 //!   `online.csv` (one row per update), `online.svg` (reward and success rate over episodes,
-//!   losses), `config.json`, `summary.json` and `checkpoints/ep_NNNNN/` (valid weight files).
+//!   losses, explained variance), `tensors.csv` and `tensors.svg` (how far each update moved
+//!   each actor tensor), `config.json`, `summary.json` (with the run's budget: agent-steps,
+//!   gradient steps, summed learning rate, throughput) and `checkpoints/ep_NNNNN/` (valid
+//!   weight files).
 //! - `rsu-train all --out DIR [--config FILE] [--seed S]`: the whole pipeline from nothing with
 //!   one seed — synthetic recordings (`DIR/data`), offline (`DIR/offline`), online
 //!   (`DIR/online`), and `DIR/policy/` with the three weight files and `provenance.json`
