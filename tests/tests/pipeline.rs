@@ -30,7 +30,9 @@ fn the_whole_pipeline_makes_a_policy_that_rsu_serve_runs() {
             .arg("--config")
             .arg(&cfg)
             .arg("--seed")
-            .arg("4"),
+            .arg("4")
+            .arg("--preset")
+            .arg("quick"),
     );
     let printed: serde_json::Value = serde_json::from_str(&stdout).expect("one JSON object");
     let policy = out.join("policy");
@@ -41,13 +43,28 @@ fn the_whole_pipeline_makes_a_policy_that_rsu_serve_runs() {
     assert_eq!(saved["seed"], 4);
     assert!(saved["command"].as_str().unwrap().contains("--seed 4"));
     assert!(saved["commit"].is_string());
+    assert_eq!(saved["preset"], "quick");
+    assert!(saved["command"]
+        .as_str()
+        .unwrap()
+        .contains("--preset quick"));
     assert_eq!(saved["online"]["episodes"], 8);
-    let evals = saved["eval"]["by_cavs"].as_array().unwrap();
-    assert_eq!(evals.len(), 3);
-    for (k, e) in evals.iter().enumerate() {
-        assert_eq!(e["cavs"], k as u64 + 1);
-        assert_eq!(e["episodes"], 3);
-        assert!(e["failure_rate_ci95"].is_array());
+    let budget = &saved["online"]["budget"];
+    assert!(budget["agent_steps"].as_u64().unwrap() > 0, "{budget}");
+    assert!(
+        budget["summed_actor_lr"].as_f64().unwrap() > 0.0,
+        "{budget}"
+    );
+    // With the safety filter and without it.
+    for key in ["eval", "eval_policy_alone"] {
+        assert_eq!(saved[key]["safety_filter"], key == "eval");
+        let evals = saved[key]["by_cavs"].as_array().unwrap();
+        assert_eq!(evals.len(), 3);
+        for (k, e) in evals.iter().enumerate() {
+            assert_eq!(e["cavs"], k as u64 + 1);
+            assert_eq!(e["episodes"], 3);
+            assert!(e["failure_rate_ci95"].is_array());
+        }
     }
     // The file's fields go over the pipeline's defaults: its 20 steps, the pipeline's snapshot
     // interval (not the offline stage's, which is 0).

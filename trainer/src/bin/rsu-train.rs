@@ -800,6 +800,21 @@ struct AllArgs {
     /// The one seed of the whole pipeline.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// The training budget: `full` (the default; what the shipped weights come from) or
+    /// `quick` (a quarter of the recordings, 3,000 offline steps per role, 960 online
+    /// episodes, 500 evaluation episodes per CAV count: for checks). `--config` is laid over it.
+    #[arg(long, value_enum, default_value_t = Preset::Full)]
+    preset: Preset,
+}
+
+/// A training budget of `rsu-train all` ([`AllConfig::preset`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+enum Preset {
+    /// The pipeline's defaults.
+    Full,
+    /// A smaller budget for checks (at most 15 minutes on this project's 2-core machine).
+    Quick,
 }
 
 /// The whole pipeline's configuration (`rsu-train all`).
@@ -846,6 +861,35 @@ impl Default for AllConfig {
     }
 }
 
+impl AllConfig {
+    /// The configuration of a preset, before `--config` is laid over it.
+    fn preset(p: Preset) -> AllConfig {
+        let full = AllConfig::default();
+        match p {
+            Preset::Full => full,
+            Preset::Quick => AllConfig {
+                recordings: 12,
+                offline: OfflineConfig {
+                    cql: CqlConfig {
+                        steps: 3000,
+                        ..full.offline.cql.clone()
+                    },
+                    ..full.offline.clone()
+                },
+                online: OnlineConfig {
+                    mappo: trainer::mappo::MappoConfig {
+                        episodes: 960,
+                        ..full.online.mappo.clone()
+                    },
+                    ..full.online.clone()
+                },
+                eval_episodes: 500,
+                ..full
+            },
+        }
+    }
+}
+
 /// The commit of the working directory, if git can tell, and whether tracked files differ
 /// from it (`None`: unknown).
 fn commit() -> (String, Option<bool>) {
@@ -885,7 +929,7 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
     // Taken before anything runs, so an edit during the run cannot mislabel it.
     let commit = commit();
     let cfg: AllConfig = match &a.config {
-        None => AllConfig::default(),
+        None => AllConfig::preset(a.preset),
         Some(p) => {
             let text = std::fs::read_to_string(p)
                 .with_context(|| format!("cannot read config {}", p.display()))?;
@@ -894,9 +938,9 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
             if !over.is_object() {
                 anyhow::bail!("config {}: must be a JSON object {{…}}", p.display());
             }
-            // Over the pipeline's own defaults (which differ from the stages' in places), so
+            // Over the preset (whose defaults differ from the stages' in places), so
             // `{"offline": {"cql": {"lambda_bc": 1}}}` keeps its 5,000 steps.
-            let mut v = serde_json::to_value(AllConfig::default())?;
+            let mut v = serde_json::to_value(AllConfig::preset(a.preset))?;
             overlay(&mut v, over);
             serde_json::from_value(v).with_context(|| format!("config {}", p.display()))?
         }
@@ -969,17 +1013,24 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
             .with_context(|| format!("cannot copy {f}"))?;
     }
     let train_s = offline::seconds_since(started);
+    // With the safety filter (as deployed) and without it (the policy alone, issue 23).
     let mut evals = Vec::new();
-    for cavs in 1..=3 {
+    let mut alone = Vec::new();
+    for (safety, cavs) in [true, false]
+        .into_iter()
+        .flat_map(|f| (1..=3).map(move |c| (f, c)))
+    {
         let opts = trainer::eval::EvalOptions {
             map: cfg.map.clone(),
             cavs,
             episodes: cfg.eval_episodes,
             seed: 1,
+            safety,
             ..trainer::eval::EvalOptions::new(policy.clone())
         };
         let s = trainer::eval::evaluate(&opts)?;
-        evals.push(serde_json::json!({
+        let list = if safety { &mut evals } else { &mut alone };
+        list.push(serde_json::json!({
             "cavs": cavs,
             "episodes": s["episodes"],
             "failure_rate": s["failure_rate"],
@@ -991,9 +1042,11 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
         }));
     }
     let provenance = serde_json::json!({
-        "command": format!("rsu-train all --out {} --seed {}{}", a.out.display(), a.seed,
+        "command": format!("rsu-train all --out {} --seed {} --preset {}{}", a.out.display(), a.seed,
+            serde_json::to_value(a.preset)?.as_str().unwrap_or("?"),
             a.config.as_ref().map_or(String::new(), |p| format!(" --config {}", p.display()))),
         "seed": a.seed,
+        "preset": a.preset,
         "commit": commit.0,
         "tracked_files_changed": commit.1,
         "config": cfg,
@@ -1004,6 +1057,7 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
         "offline": offline,
         "online": online,
         "eval": {"map": cfg.map, "seed": 1, "safety_filter": true, "by_cavs": evals},
+        "eval_policy_alone": {"map": cfg.map, "seed": 1, "safety_filter": false, "by_cavs": alone},
         "seconds_total": offline::seconds_since(started),
     });
     std::fs::write(
@@ -1034,5 +1088,29 @@ fn main() {
             eprintln!("error: {e:#}");
             std::process::exit(2);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_quick_preset_changes_only_the_budget() {
+        let (full, quick) = (
+            AllConfig::preset(Preset::Full),
+            AllConfig::preset(Preset::Quick),
+        );
+        assert_eq!(full, AllConfig::default());
+        assert_eq!((quick.recordings, full.recordings), (12, 48));
+        assert_eq!(quick.offline.cql.steps, 3000);
+        assert_eq!(quick.online.mappo.episodes, 960);
+        assert_eq!(quick.eval_episodes, 500);
+        let mut back = quick.clone();
+        back.recordings = full.recordings;
+        back.offline.cql.steps = full.offline.cql.steps;
+        back.online.mappo.episodes = full.online.mappo.episodes;
+        back.eval_episodes = full.eval_episodes;
+        assert_eq!(back, full, "nothing else differs");
     }
 }
