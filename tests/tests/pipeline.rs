@@ -52,9 +52,12 @@ fn the_whole_pipeline_makes_a_policy_that_rsu_serve_runs() {
     let budget = &saved["online"]["budget"];
     assert!(budget["agent_steps"].as_u64().unwrap() > 0, "{budget}");
     assert!(
-        budget["summed_actor_lr"].as_f64().unwrap() > 0.0,
+        budget["critic_gradient_steps"].as_u64().unwrap() > 0,
         "{budget}"
     );
+    // Two updates of 4 episodes, both inside the critic's 3-update warm-up: no actor step.
+    assert_eq!(budget["actor_gradient_steps"], 0, "{budget}");
+    assert_eq!(budget["summed_actor_lr"], 0.0, "{budget}");
     // With the safety filter and without it.
     for key in ["eval", "eval_policy_alone"] {
         assert_eq!(saved[key]["safety_filter"], key == "eval");
