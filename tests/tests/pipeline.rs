@@ -12,7 +12,7 @@ const TINY: &str = r#"{
   "offline": {"cql": {"steps": 20, "batch": 64, "hidden": [32, 32], "log_every": 10, "bc_warmup": 5}},
   "online": {"mappo": {"episodes": 8, "envs": 4, "critic_hidden": [32, 32], "d_model": 8,
                        "heads": 2, "minibatch": 128, "maps": ["cross4"], "eval_every": 0,
-                       "checkpoint_every": 0}},
+                       "checkpoint_every": 0, "critic_warmup_updates": 1}},
   "eval_episodes": 3
 }"#;
 
@@ -55,9 +55,12 @@ fn the_whole_pipeline_makes_a_policy_that_rsu_serve_runs() {
         budget["critic_gradient_steps"].as_u64().unwrap() > 0,
         "{budget}"
     );
-    // Two updates of 4 episodes, both inside the critic's 3-update warm-up: no actor step.
-    assert_eq!(budget["actor_gradient_steps"], 0, "{budget}");
-    assert_eq!(budget["summed_actor_lr"], 0.0, "{budget}");
+    // Two updates of 4 episodes, the first the critic's warm-up: the actors step in the second,
+    // at the rate decayed by half (4 of 8 episodes done before it).
+    let steps = budget["actor_gradient_steps"].as_u64().unwrap();
+    assert!(steps > 0 && steps < budget["critic_gradient_steps"].as_u64().unwrap());
+    let lr = budget["summed_actor_lr"].as_f64().unwrap();
+    assert!((lr - 1e-5 * 0.5 * steps as f64).abs() < 1e-15, "{budget}");
     // With the safety filter and without it.
     for key in ["eval", "eval_policy_alone"] {
         assert_eq!(saved[key]["safety_filter"], key == "eval");

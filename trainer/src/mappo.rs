@@ -45,11 +45,15 @@
 //! (|δ_i| + ε)^α` with `δ_i` the return's error under the current critic, importance weights
 //! `(1/(B·P(i)))^β`, `β` annealed from `per_beta0` to 1 over the run, rescaled to mean 1 in each
 //! minibatch; priorities refreshed from each minibatch). Losses: the clipped surrogate with
-//! entropy bonus for the actors ([`ppo_surrogate`]), squared error of the normalised value for
-//! the critic, both weighted by the importance weights; each network's gradient clipped to
-//! `max_grad_norm`; Adam, optionally with linear learning-rate decay. The first
-//! `critic_warmup_updates` updates train only the critic, so a fresh critic does not drag a
-//! pre-trained actor around.
+//! entropy bonus for the actors ([`ppo_surrogate`]), half the squared error (or Huber's loss) of
+//! the normalised value for the critic, optionally clipped around the rollout's values
+//! ([`value_loss`]), both weighted by the importance weights; each network's gradient clipped
+//! to `max_grad_norm`; Adam, optionally with linear learning-rate decay. The first
+//! `critic_warmup_updates` updates train only the critic (fewer, with
+//! `critic_warmup_explained_variance`, once the critic explains the returns that well), so a
+//! fresh critic does not drag a pre-trained actor around. Each update reports how far it moved
+//! every actor tensor ([`TensorChange`]) and its gradient steps and learning rate (the run's
+//! budget: `crate::online::budget`).
 //!
 //! **Curriculum**: the run's episodes are split into stages by share (default 1, 2, then 3
 //! CAVs), with background traffic and pedestrians as hil_sim's defaults; update `k` runs on map
@@ -207,8 +211,9 @@ pub struct MappoConfig {
     /// this of the rollout's value, in normalised units, and the larger of the clipped and the
     /// unclipped loss is taken; `None`: off.
     pub value_clip: Option<f64>,
-    /// How a CAV's own timeout ends its trajectory. `"terminal"`: absorbing, with the timeout
-    /// penalty — which the observation cannot predict, since the CAV's observation at the limit
+    /// How running out of time ends a CAV's trajectory (its own `scenario.timeout_s`, or the
+    /// scenario's horizon, which times out every unfinished CAV). `"terminal"`: absorbing, with
+    /// the timeout penalty — which the observation cannot predict, since the CAV's observation at the limit
     /// is the one it had for the ~800 steps before. `"bootstrap"`: a truncation, as SB3's
     /// `TimeLimit.truncated` and MAPPO's `use_proper_time_limits` treat it: GAE bootstraps from
     /// the critic's value where the CAV is, and the timeout penalty is not charged (waiting is
@@ -279,7 +284,7 @@ pub enum ValueLoss {
     Huber,
 }
 
-/// How a CAV's own timeout ends its trajectory ([`MappoConfig::time_limit`]).
+/// How running out of time ends a CAV's trajectory ([`MappoConfig::time_limit`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum TimeLimit {
@@ -1165,12 +1170,13 @@ pub struct Transition {
     pub value: f32,
     /// The reward of the step.
     pub reward: f32,
-    /// The state after this step is absorbing (the agent got through, crashed, left the road or
-    /// ran out of time): no value follows.
+    /// The state after this step is absorbing (the agent got through, crashed, left the road,
+    /// or, with [`MappoConfig::time_limit`] `terminal`, ran out of time: its own limit or the
+    /// scenario's horizon): no value follows.
     pub terminal: bool,
     /// When the trajectory is cut off here by an end the agent did not cause (another road
-    /// user's crash, another CAV's failure, the episode's time limit): `V(s')` in return units,
-    /// the GAE bootstrap; else 0.
+    /// user's crash, another CAV's failure) or, with `time_limit` `bootstrap`, by running out of
+    /// time: `V(s')` in return units, the GAE bootstrap; else 0.
     pub bootstrap: f32,
 }
 
@@ -1385,7 +1391,8 @@ pub struct UpdateStats {
     pub std: f64,
     /// The actors were updated (false during the critic's warm-up).
     pub actors_trained: bool,
-    /// Gradient steps of the actors in this update (minibatches, 0 during the warm-up).
+    /// The actors' gradient steps in this update, counted as minibatches: in each, every actor
+    /// whose role has rows in it takes one step (0 during the warm-up).
     pub actor_steps: usize,
     /// The actors' learning rate in this update (after the decay).
     pub actor_lr: f64,
@@ -1639,6 +1646,13 @@ impl Learner {
         } else {
             0.0
         };
+        // The rollout's values as the critic gave them (in the statistics they were collected
+        // under, which the critic's outputs still follow at the start of this update): value
+        // clipping's anchor.
+        let old: Vec<f32> = buf
+            .iter()
+            .map(|t| self.norm.normalise(f64::from(t.value)) as f32)
+            .collect();
         self.norm.update(&ret);
         let target: Vec<f32> = ret.iter().map(|&g| self.norm.normalise(g) as f32).collect();
         let mean = adv.iter().sum::<f64>() / n as f64;
@@ -1646,15 +1660,10 @@ impl Learner {
             .sqrt()
             .max(1e-8);
         let adv: Vec<f64> = adv.iter().map(|a| (a - mean) / sd).collect();
-        // The rollout's values in the updated normalisation: value clipping's anchor.
-        let old: Vec<f32> = buf
+        let td: Vec<f64> = buf
             .iter()
-            .map(|t| self.norm.normalise(f64::from(t.value)) as f32)
-            .collect();
-        let td: Vec<f64> = target
-            .iter()
-            .zip(&old)
-            .map(|(&g, &v)| f64::from(g) - f64::from(v))
+            .zip(&target)
+            .map(|(t, &g)| f64::from(g) - self.norm.normalise(f64::from(t.value)))
             .collect();
         let mut per = Prioritized::new(&td, cfg.per_alpha, cfg.per_eps);
         let beta = cfg.per_beta0 + (1.0 - cfg.per_beta0) * progress.clamp(0.0, 1.0);
@@ -2265,6 +2274,42 @@ mod tests {
         assert_eq!(value_loss(3.0, 2.0, 0.0, &cfg), (1.125, 0.0));
         // Inside the clip range both are the same.
         assert_eq!(value_loss(0.25, 1.0, 0.0, &cfg), (0.28125, -0.75));
+    }
+
+    #[test]
+    fn value_clipping_is_anchored_where_the_critic_starts() {
+        // Before the critic's first step every value is where the rollout's was, so one
+        // minibatch of one epoch is the plain loss's step even with a tiny clip range — also in
+        // the first update, where the return statistics move from nothing to the returns'.
+        let cfg = MappoConfig {
+            hidden: vec![16],
+            critic_hidden: vec![16],
+            d_model: 8,
+            heads: 2,
+            epochs: 1,
+            minibatch: 1 << 20,
+            critic_warmup_updates: 10,
+            ..MappoConfig::default()
+        };
+        let setup = hil_sim::episode::Setup::new(
+            hil_sim::map::load("cross4").unwrap(),
+            hil_sim::config::SimConfig::default(),
+        );
+        let mut envs = vec![Env::new(&setup, 1).unwrap(), Env::new(&setup, 1).unwrap()];
+        let mut plain = Learner::new(cfg.clone(), None, 4);
+        let mut clipped = Learner::new(
+            MappoConfig {
+                value_clip: Some(0.01),
+                ..cfg
+            },
+            None,
+            4,
+        );
+        let ro = plain.collect(&mut envs, 0);
+        let (a, b) = (plain.update(&ro, 0.0), clipped.update(&ro, 0.0));
+        assert!(a.critic_rms_change > 0.0);
+        assert_eq!(plain.critic.params.data, clipped.critic.params.data);
+        assert_eq!(a.critic_loss, b.critic_loss);
     }
 
     /// A learner whose actors brake as hard as they can (head weights 0, bias −6), so its CAV

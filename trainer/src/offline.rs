@@ -21,7 +21,9 @@
 //! is the V2I self-report, one uplink latency old (`data.steering`, `data.report_latency_ms`),
 //! and its frame has been through hil_sim's BEV sensor model (`data.bev`). The test
 //! `trainer/tests/obs_parity.rs` holds this to the plant's deployed observations, element by
-//! element.
+//! element within 1e-6, with the sensor's noise and misses and V2I loss off on both sides and
+//! the recording in memory (inD's files resample 10 → 25 → 10 Hz, which alone moves elements by
+//! up to 7e-3), and checks separately that the offline frames carry the plant's sensor noise.
 //!
 //! **Validation split.** With two or more recordings, the last `⌈val_fraction · n⌉` of them (by
 //! id) are held out whole; with one recording, the scenes that start last (the final

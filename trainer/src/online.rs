@@ -84,7 +84,8 @@ pub struct OnlineRow {
 pub struct Budget {
     /// Agent-steps (one CAV's transition each) collected.
     pub agent_steps: usize,
-    /// The actors' gradient steps (per minibatch; the actors of all roles step together).
+    /// The actors' gradient steps, counted as minibatches (in each, every actor whose role has
+    /// rows in it steps once; a rare role's actor steps in fewer).
     pub actor_gradient_steps: usize,
     /// The critic's gradient steps.
     pub critic_gradient_steps: usize,

@@ -599,7 +599,11 @@ fn write_online_log(out: &Path, rows: &[OnlineRow]) -> anyhow::Result<()> {
     write_tensor_log(out, rows)
 }
 
-/// The tensors actors' plotted in `tensors.svg`: the trunk, the head and the attention branch.
+/// The smallest RMS change `tensors.svg` draws (−9 on its log10 axis): a tensor that did not
+/// move at all is drawn there.
+const TENSOR_FLOOR: f64 = 1e-9;
+
+/// The actors' tensors plotted in `tensors.svg`: the trunk, the head and the attention branch.
 const PLOTTED_TENSORS: [&str; 6] = [
     "trunk.0.weight",
     "trunk.1.weight",
@@ -611,7 +615,7 @@ const PLOTTED_TENSORS: [&str; 6] = [
 
 /// `tensors.csv` (per update, actor and tensor: the RMS change and the RMS after it) and
 /// `tensors.svg` (log10 of the RMS change per update of the main tensors, a panel per actor, and
-/// the critic's), so a tensor that does not train shows.
+/// the critic's; a change of 0 at [`TENSOR_FLOOR`]), so a tensor that does not train shows.
 fn write_tensor_log(out: &Path, rows: &[OnlineRow]) -> anyhow::Result<()> {
     let mut csv = String::from("update,episodes,actor,tensor,rms_change,rms\n");
     for r in rows {
@@ -624,7 +628,9 @@ fn write_tensor_log(out: &Path, rows: &[OnlineRow]) -> anyhow::Result<()> {
     }
     let p = out.join("tensors.csv");
     std::fs::write(&p, csv).with_context(|| format!("cannot write {}", p.display()))?;
-    let log = |x: f64| if x > 0.0 { x.log10() } else { f64::NAN };
+    // A change of exactly 0 (no gradient reached the tensor) is drawn at the floor, not left
+    // out: it is what the plot is for.
+    let log = |x: f64| x.max(TENSOR_FLOOR).log10();
     let mut actors: Vec<&str> = Vec::new();
     for t in rows.iter().flat_map(|r| &r.stats.tensors) {
         if !actors.contains(&t.actor.as_str()) {
@@ -658,7 +664,7 @@ fn write_tensor_log(out: &Path, rows: &[OnlineRow]) -> anyhow::Result<()> {
         .collect();
     let titles: Vec<String> = actors
         .iter()
-        .map(|a| format!("{a} actor: log10 RMS change per update"))
+        .map(|a| format!("{a} actor: log10 RMS change per update (−9: none)"))
         .collect();
     let mut panels: Vec<plot::Panel<'_>> = curves
         .iter()
@@ -800,7 +806,7 @@ struct AllArgs {
     /// The one seed of the whole pipeline.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// The training budget: `full` (the default; what the shipped weights come from) or
+    /// The training budget: `full` (the default; the budget the shipped weights come from) or
     /// `quick` (a quarter of the recordings, 3,000 offline steps per role, 960 online
     /// episodes, 500 evaluation episodes per CAV count: for checks). `--config` is laid over it.
     #[arg(long, value_enum, default_value_t = Preset::Full)]
