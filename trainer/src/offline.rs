@@ -60,7 +60,7 @@ use crate::cql::{Actor, Batch, Cql, CqlConfig, Losses};
 use crate::frames;
 use crate::ind;
 use crate::scenes::{self, ObsModel, ReplayOutcome, Scene, Skipped};
-use crate::transitions::{ActionLimits, SteeringPhase};
+use crate::transitions::{ActionLimits, ActionPhase, SteeringPhase};
 
 /// The step of the offline data, s (the RSU's 10 Hz).
 pub const DT: f64 = 0.1;
@@ -160,6 +160,13 @@ pub struct DataConfig {
     /// ms). The actions are estimated the same way with either. The effect on a trained policy
     /// has not been measured yet.
     pub steering: SteeringPhase,
+    /// Which recorded step a transition's action label comes from (issue 23): `"applied"`, the
+    /// default, the driver's action in the step that the deployed command from that
+    /// observation acts in (one 50 ms downlink step later: the acceleration label moves one
+    /// step on; the steering-rate label already was that step's); or `"same"`, the offline
+    /// stage before issue 23, whose acceleration label was one step earlier than its
+    /// steering-rate label.
+    pub action_phase: ActionPhase,
     /// Uplink latency of the self-report, ms, rounded up to whole steps as hil_sim's V2I
     /// channel does (its `v2i.uplink_latency_ms`; default 50, one step). Message loss (hil_sim's
     /// `v2i.loss`) is not modelled offline.
@@ -193,6 +200,7 @@ impl Default for DataConfig {
             speed_blend_s: 6.0,
             restarts: 0,
             steering: SteeringPhase::Report,
+            action_phase: ActionPhase::Applied,
             report_latency_ms: 50.0,
             bev: Some(BevConfig {
                 false_positives_per_frame: 0.0,
@@ -278,6 +286,7 @@ impl DataConfig {
     pub fn obs_model(&self, centre: [f64; 2], seed: u64) -> ObsModel {
         ObsModel {
             steering: self.steering,
+            action_phase: self.action_phase,
             report_delay: hil_sim::v2i::latency_steps(self.report_latency_ms / 1e3, DT) as usize,
             bev: self.bev.clone(),
             centre,

@@ -75,7 +75,7 @@ use hil_sim::vehicle::{Kinematics, VehicleParams};
 
 use crate::frames;
 use crate::ind::{IndRecording, TrackState};
-use crate::transitions::{self, observe, ActionLimits, SteeringPhase};
+use crate::transitions::{self, observe, ActionLimits, ActionPhase, SteeringPhase};
 
 /// Time a replayed policy may take beyond the recorded driver's, s.
 pub const REPLAY_EXTRA_S: f64 = 20.0;
@@ -108,6 +108,8 @@ pub struct EgoState {
 pub struct ObsModel {
     /// Which steering angle an observation carries.
     pub steering: SteeringPhase,
+    /// Which recorded step an observation's action label comes from.
+    pub action_phase: ActionPhase,
     /// With [`SteeringPhase::Report`]: steps from a state to the observation that holds its
     /// report (the uplink latency in whole steps, `hil_sim::v2i::latency_steps`).
     pub report_delay: usize,
@@ -126,6 +128,7 @@ impl ObsModel {
     pub fn next_exact() -> ObsModel {
         ObsModel {
             steering: SteeringPhase::Next,
+            action_phase: ActionPhase::Same,
             report_delay: 0,
             bev: None,
             centre: [0.0, 0.0],
@@ -319,7 +322,10 @@ pub fn scenes_of(
             route,
             first: frame_of(start),
             states: ego[start..].to_vec(),
-            actions: actions[start..end].to_vec(),
+            actions: match model.action_phase {
+                ActionPhase::Applied => transitions::applied_labels(&actions)[start..end].to_vec(),
+                ActionPhase::Same => actions[start..end].to_vec(),
+            },
             length,
             width,
             obs: model.clone(),

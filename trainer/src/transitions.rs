@@ -108,6 +108,31 @@ pub fn estimate_actions(
     (steer, actions)
 }
 
+/// Which recorded step an offline observation's action label is taken from
+/// (`offline::DataConfig::action_phase`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionPhase {
+    /// The step that the deployed command made from observation `k` acts in: the RSU's command
+    /// reaches the CAV one downlink step later (50 ms at 10 Hz), so the driver's action of step
+    /// `k + 1 → k + 2`. The steering-rate label of [`estimate_actions`] is already that step's
+    /// (its `steer[k]` is state `k + 1`'s angle); the acceleration label is moved one step on
+    /// ([`applied_labels`]).
+    #[default]
+    Applied,
+    /// [`estimate_actions`] as it is (the offline stage before issue 23): the acceleration of
+    /// step `k → k + 1`, one step before the steering rate's.
+    Same,
+}
+
+/// `actions` ([`estimate_actions`]'s) with each acceleration label taken from the next step
+/// ([`ActionPhase::Applied`]); the last action, with no next step, keeps its own.
+pub fn applied_labels(actions: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    (0..actions.len())
+        .map(|k| [actions[(k + 1).min(actions.len() - 1)][0], actions[k][1]])
+        .collect()
+}
+
 /// Which steering angle an offline observation carries (`offline::DataConfig::steering`;
 /// module docs).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -338,6 +363,40 @@ mod tests {
         assert!((1..own.len()).all(|k| held[k] == own[k - 1]));
         assert_eq!(reports(&own, 0), own);
         assert!((2..own.len()).all(|k| reports(&own, 2)[k] == own[k - 2]));
+    }
+
+    #[test]
+    fn applied_labels_take_the_acceleration_of_the_next_step() {
+        // Speeds 0, 1, 3, 6 m/s at 1 s steps, on a circle that tightens: accelerations 1, 2, 3.
+        let acts = [[1.0, 0.1], [2.0, 0.2], [3.0, 0.3]];
+        assert_eq!(
+            applied_labels(&acts),
+            vec![[2.0, 0.1], [3.0, 0.2], [3.0, 0.3]]
+        );
+        assert!(applied_labels(&[]).is_empty());
+        // On a real track: label k's acceleration is the speed change of step k + 1 → k + 2.
+        let s: Vec<TrackState> = (0..6)
+            .map(|k| {
+                let v = 2.0 + 0.5 * f64::from(k * k);
+                TrackState {
+                    frame: k,
+                    x: f64::from(k),
+                    y: 0.0,
+                    heading: 0.0,
+                    vx: v,
+                    vy: 0.0,
+                    ax: 0.0,
+                    ay: 0.0,
+                }
+            })
+            .collect();
+        let (_, act) = estimate_actions(&s, 0.1, 2.8, &ActionLimits::default());
+        let labels = applied_labels(&act);
+        for k in 0..4 {
+            let want = ((s[k + 2].vx - s[k + 1].vx) / 0.1).clamp(-6.0, 3.0);
+            assert!((labels[k][0] - want).abs() < 1e-9, "{k}: {labels:?}");
+            assert_eq!(labels[k][1], act[k][1]);
+        }
     }
 
     #[test]
