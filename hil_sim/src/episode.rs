@@ -682,6 +682,13 @@ pub fn run_many(
 /// `min_ttc_p5` is the 5th percentile (nearest rank) over episodes of each episode's smallest
 /// TTC, finite values only (`null` if none); `failure_kinds` counts the failed episodes by
 /// outcome, and their collisions by pair type ([`CollisionInfo::pair`]).
+///
+/// `background_collisions` counts the episodes ended by a collision without a CAV in it (two
+/// background drivers, a driver and a pedestrian, …). They are failures in `failure_rate`,
+/// but say nothing of the CAVs, whose episode stopped before they were through; so
+/// `cav_failures` leaves them out, and `cav_failure_rate` (with its Wilson
+/// `cav_failure_rate_ci95`) is `cav_failures` over the episodes that remain (`null` if none):
+/// the CAVs' failure rate where their outcome was seen.
 pub fn summary(
     setup: &Setup,
     controller: &str,
@@ -716,6 +723,15 @@ pub fn summary(
         .iter()
         .filter(|r| r.collision.is_some_and(|c| c.cav_involved))
         .count();
+    // Episodes that a collision between road users other than the CAVs ended (two background
+    // drivers, a driver and a pedestrian …): the CAVs' own outcome is unknown there, since the
+    // episode stopped before they were through.
+    let background = results
+        .iter()
+        .filter(|r| r.collision.is_some_and(|c| !c.cav_involved))
+        .count() as u64;
+    let cav_failures = failures - background;
+    let observed = n - background;
     let timed = results.iter().filter(|r| r.timed_conflict).count();
     let hidden = results
         .iter()
@@ -754,6 +770,10 @@ pub fn summary(
         "failure_rate": failures as f64 / n as f64,
         "failure_rate_ci95": ci,
         "failure_kinds": failure_kinds,
+        "background_collisions": background,
+        "cav_failures": cav_failures,
+        "cav_failure_rate": if observed > 0 { serde_json::json!(cav_failures as f64 / observed as f64) } else { serde_json::Value::Null },
+        "cav_failure_rate_ci95": if observed > 0 { serde_json::json!(stats::wilson95(cav_failures, observed)) } else { serde_json::Value::Null },
         "cav_collisions": cav_collisions,
         "cav_collisions_with_occluded": occluded,
         "collisions_by_pair": pairs,
@@ -770,4 +790,70 @@ pub fn summary(
         "wall_s": wall,
         "vehicle_steps_per_s": vsteps as f64 / wall.max(1e-9),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(
+        seed: u64,
+        outcome: Outcome,
+        collision: Option<(AgentKind, AgentKind)>,
+    ) -> EpisodeResult {
+        EpisodeResult {
+            seed,
+            outcome,
+            collision: collision.map(|(a, b)| CollisionInfo {
+                t: 1.0,
+                a,
+                b,
+                cav_involved: a == AgentKind::Cav || b == AgentKind::Cav,
+                occluded: false,
+                seen_for_s: None,
+                movements: [None, None],
+                non_yielding: [None, None],
+                speeds: [5.0, 5.0],
+            }),
+            travel_times: Vec::new(),
+            min_ttc: f64::INFINITY,
+            max_jerk: 0.0,
+            rms_jerk: 0.0,
+            sim_time: 10.0,
+            vehicle_steps: 100,
+            timed_conflict: false,
+            hidden_conflict_at_decision: false,
+            watchdog_steps: 0,
+            v2i_lost: 0,
+        }
+    }
+
+    #[test]
+    fn background_collisions_are_counted_apart_from_the_cavs_failures() {
+        let setup = Setup::new(crate::map::load("cross4").unwrap(), SimConfig::default());
+        let (cav, car, ped) = (AgentKind::Cav, AgentKind::Car, AgentKind::Pedestrian);
+        let results = [
+            result(1, Outcome::Success, None),
+            result(2, Outcome::Success, None),
+            result(3, Outcome::Collision, Some((car, car))),
+            result(4, Outcome::Collision, Some((car, ped))),
+            result(5, Outcome::Collision, Some((cav, car))),
+            result(6, Outcome::Timeout, None),
+            result(7, Outcome::OffRoad, None),
+            result(8, Outcome::Success, None),
+        ];
+        let s = summary(&setup, "test", 1, 1, &results, 1.0);
+        assert_eq!(s["failures"], 5);
+        assert_eq!(s["failure_rate"], 5.0 / 8.0);
+        assert_eq!(s["background_collisions"], 2);
+        assert_eq!(s["cav_failures"], 3);
+        // Over the 6 episodes whose CAV outcome was seen.
+        assert_eq!(s["cav_failure_rate"], 0.5);
+        let ci: Vec<f64> = serde_json::from_value(s["cav_failure_rate_ci95"].clone()).unwrap();
+        assert_eq!(ci, crate::stats::wilson95(3, 6).to_vec());
+        // Every episode ended by background drivers: no CAV rate at all.
+        let all = [result(1, Outcome::Collision, Some((car, car)))];
+        let s = summary(&setup, "test", 1, 1, &all, 1.0);
+        assert!(s["cav_failure_rate"].is_null() && s["cav_failure_rate_ci95"].is_null());
+    }
 }
