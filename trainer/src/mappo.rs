@@ -55,8 +55,9 @@
 //! every actor tensor ([`TensorChange`]) and its gradient steps and learning rate (the run's
 //! budget: `crate::online::budget`).
 //!
-//! **Curriculum**: the run's episodes are split into stages by share (default 1, 2, then 3
-//! CAVs), with background traffic and pedestrians as hil_sim's defaults; update `k` runs on map
+//! **Curriculum**: the run's episodes are split into stages by share (default: 1 CAV on a
+//! truly empty junction — no traffic, pedestrians, parked cars or false detections — then 1, 2
+//! and 3 CAVs), with background traffic and pedestrians as hil_sim's defaults; update `k` runs on map
 //! `maps[k mod len]` (default `cross4` and CARLA Town03 junction 730; a map whose file is absent
 //! is left out with a warning).
 
@@ -93,6 +94,11 @@ pub struct Stage {
     /// default: the configured scene). Evaluation always uses the configured scene.
     #[serde(default = "one")]
     pub traffic: f64,
+    /// Factor, 0 to 1, on the scene's static clutter: the share of episodes with parked cars
+    /// and the BEV's false detections per frame (1, the default: as configured). The default
+    /// curriculum's empty stage has 0 (issue 23: before, its "empty junction" kept both).
+    #[serde(default = "one")]
+    pub clutter: f64,
 }
 
 fn one() -> f64 {
@@ -106,12 +112,16 @@ impl Stage {
             cavs,
             share,
             traffic: 1.0,
+            clutter: 1.0,
         }
     }
 
     /// The simulator configuration of this stage, from the configured one.
     pub fn sim(&self, base: &hil_sim::config::SimConfig) -> hil_sim::config::SimConfig {
-        base.with_traffic_scaled(self.traffic)
+        let mut c = base.with_traffic_scaled(self.traffic);
+        c.scenario.parked_share *= self.clutter;
+        c.bev.false_positives_per_frame *= self.clutter;
+        c
     }
 }
 
@@ -341,6 +351,7 @@ impl Default for MappoConfig {
             curriculum: vec![
                 Stage {
                     traffic: 0.0,
+                    clutter: 0.0,
                     ..Stage::new(1, 0.15)
                 },
                 Stage::new(1, 0.2),
@@ -468,6 +479,9 @@ impl MappoConfig {
             }
             if !(0.0..=1.0).contains(&st.traffic) {
                 return bad("curriculum", "every stage's traffic must be 0 to 1");
+            }
+            if !(0.0..=1.0).contains(&st.clutter) {
+                return bad("curriculum", "every stage's clutter must be 0 to 1");
             }
         }
         if self.maps.is_empty() {
@@ -2510,13 +2524,17 @@ mod tests {
         assert_eq!(empty.traffic.major_rate_vph, 0.0);
         assert_eq!(empty.pedestrians.rate_per_crosswalk_ph, 0.0);
         assert_eq!(empty.scenario.conflict_share, 0.0);
+        // Truly empty: no parked cars, no false detections either.
+        assert!(base.scenario.parked_share > 0.0 && base.bev.false_positives_per_frame > 0.0);
+        assert_eq!(empty.scenario.parked_share, 0.0);
+        assert_eq!(empty.bev.false_positives_per_frame, 0.0);
         assert_eq!(cfg.curriculum[1].sim(&base), base);
     }
 
     #[test]
     fn bad_configurations_are_named() {
         type Spoil = fn(&mut MappoConfig);
-        let cases: [(&str, Spoil); 13] = [
+        let cases: [(&str, Spoil); 14] = [
             ("critic_warmup_explained_variance", |c| {
                 c.critic_warmup_explained_variance = Some(f64::NAN)
             }),
@@ -2530,6 +2548,7 @@ mod tests {
             ("heads", |c| c.heads = 3),
             ("curriculum", |c| c.curriculum[0].cavs = 9),
             ("curriculum", |c| c.curriculum[0].traffic = 1.5),
+            ("curriculum", |c| c.curriculum[0].clutter = -0.5),
             ("maps", |c| c.maps.clear()),
             ("actor_lr", |c| c.actor_lr = f64::NAN),
         ];
