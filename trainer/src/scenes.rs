@@ -62,6 +62,9 @@
 //!   goes through the plant's BEV sensor model ([`frames::sense`]: range, misses, noise; the
 //!   ego, a CAV, never missed), seeded per recording, track and frame, so the same step always
 //!   gives the same observation. The rewards ([`step_info`]) are scored on the recorded frames.
+//! - **Action labels**: with [`ActionPhase::Applied`], the driver's action in the step that the
+//!   deployed command from this observation acts in, one downlink step later
+//!   ([`transitions::applied_labels`]); with [`ActionPhase::Same`], the labels of before.
 
 use runtime::geometry::{JunctionGeometry, RouteMap, RoutePath};
 use runtime::obs::Observation;
