@@ -125,13 +125,23 @@ struct Summary {
     seconds_total: f64,
 }
 
+/// The offline stage's configuration: the file's fields laid over the defaults, objects field by
+/// field, so `{"data": {"bev": {"pos_noise_m": 0.2}}}` keeps the offline BEV's other defaults
+/// (its 0 false detections among them).
 fn read_config(path: Option<&Path>) -> anyhow::Result<OfflineConfig> {
     let cfg: OfflineConfig = match path {
         None => OfflineConfig::default(),
         Some(p) => {
             let text = std::fs::read_to_string(p)
                 .with_context(|| format!("cannot read config {}", p.display()))?;
-            serde_json::from_str(&text).with_context(|| format!("config {}", p.display()))?
+            let over: serde_json::Value =
+                serde_json::from_str(&text).with_context(|| format!("config {}", p.display()))?;
+            if !over.is_object() {
+                anyhow::bail!("config {}: must be a JSON object {{…}}", p.display());
+            }
+            let mut v = serde_json::to_value(OfflineConfig::default())?;
+            overlay(&mut v, over);
+            serde_json::from_value(v).with_context(|| format!("config {}", p.display()))?
         }
     };
     validate_offline(&cfg)?;
@@ -1100,6 +1110,41 @@ fn main() {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_offline_config_is_laid_over_the_defaults() {
+        let dir = std::env::temp_dir().join(format!("rsu-train-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let write = |name: &str, text: &str| {
+            let p = dir.join(name);
+            std::fs::write(&p, text).unwrap();
+            p
+        };
+        let p = write("bev.json", r#"{"data": {"bev": {"pos_noise_m": 0.2}}}"#);
+        let cfg = read_config(Some(&p)).unwrap();
+        let bev = cfg.data.bev.unwrap();
+        assert_eq!(bev.pos_noise_m, 0.2);
+        assert_eq!(
+            bev.false_positives_per_frame, 0.0,
+            "the offline default kept"
+        );
+        assert_eq!(cfg.cql, CqlConfig::default());
+        let p = write("null.json", r#"{"data": {"bev": null}}"#);
+        assert!(read_config(Some(&p)).unwrap().data.bev.is_none());
+        for (name, text, says) in [
+            ("array.json", "[0.5]", "must be a JSON object"),
+            ("unknown.json", r#"{"data": {"nope": 1}}"#, "nope"),
+            (
+                "fp.json",
+                r#"{"data": {"bev": {"false_positives_per_frame": 0.1}}}"#,
+                "false_positives_per_frame",
+            ),
+        ] {
+            let err = format!("{:#}", read_config(Some(&write(name, text))).unwrap_err());
+            assert!(err.contains(says), "{name}: {err}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn the_quick_preset_changes_only_the_budget() {
