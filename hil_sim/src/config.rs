@@ -301,6 +301,16 @@ impl SimConfig {
         c
     }
 
+    /// The same configuration with the scene's static clutter scaled by `factor`: the share of
+    /// episodes with parked cars and the BEV's false detections per frame (0 with
+    /// [`SimConfig::with_traffic_scaled`]`(0)`: a truly empty junction; 1: unchanged).
+    pub fn with_clutter_scaled(&self, factor: f64) -> SimConfig {
+        let mut c = self.clone();
+        c.scenario.parked_share *= factor;
+        c.bev.false_positives_per_frame *= factor;
+        c
+    }
+
     /// Checks every range rule; the first broken one is the error.
     pub fn validate(&self) -> Result<(), ConfigError> {
         fn bad(field: &'static str, value: f64, rule: &'static str) -> ConfigError {
@@ -428,6 +438,21 @@ impl SimConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn scaling_the_clutter_scales_parked_cars_and_false_detections_only() {
+        let base = SimConfig::default();
+        assert_eq!(base.with_clutter_scaled(1.0), base);
+        let bare = base.with_clutter_scaled(0.0);
+        bare.validate().unwrap();
+        assert!(base.scenario.parked_share > 0.0 && base.bev.false_positives_per_frame > 0.0);
+        assert_eq!(bare.scenario.parked_share, 0.0);
+        assert_eq!(bare.bev.false_positives_per_frame, 0.0);
+        let mut rest = bare.clone();
+        rest.scenario.parked_share = base.scenario.parked_share;
+        rest.bev.false_positives_per_frame = base.bev.false_positives_per_frame;
+        assert_eq!(rest, base, "nothing else changes");
+    }
 
     #[test]
     fn scaling_the_traffic_scales_the_moving_road_users_only() {

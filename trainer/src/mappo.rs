@@ -118,10 +118,8 @@ impl Stage {
 
     /// The simulator configuration of this stage, from the configured one.
     pub fn sim(&self, base: &hil_sim::config::SimConfig) -> hil_sim::config::SimConfig {
-        let mut c = base.with_traffic_scaled(self.traffic);
-        c.scenario.parked_share *= self.clutter;
-        c.bev.false_positives_per_frame *= self.clutter;
-        c
+        base.with_traffic_scaled(self.traffic)
+            .with_clutter_scaled(self.clutter)
     }
 }
 
@@ -1448,9 +1446,9 @@ fn rms(x: impl Iterator<Item = f64>) -> f64 {
 /// Per tensor of `after` (in the weight file's order, then log σ), the change from `before`.
 fn tensor_changes(actor: &str, net: &PolicyNet, before: &[f32]) -> Vec<TensorChange> {
     let after = &net.params.data;
-    let file = net.export(Role::Straight);
+    let header = net.architecture().header(Role::Straight);
     let mut at = 0;
-    let mut out = Vec::with_capacity(file.tensors.len() + 1);
+    let mut out = Vec::new();
     let mut push = |tensor: &str, r: Range<usize>| {
         out.push(TensorChange {
             actor: actor.to_string(),
@@ -1461,9 +1459,9 @@ fn tensor_changes(actor: &str, net: &PolicyNet, before: &[f32]) -> Vec<TensorCha
             rms: rms(r.map(|i| f64::from(after[i]))),
         });
     };
-    for t in &file.tensors {
-        push(t.name.as_str(), at..at + t.data.len());
-        at += t.data.len();
+    for t in header.expected_tensors() {
+        push(t.name.as_str(), at..at + t.shape.len());
+        at += t.shape.len();
     }
     push("log_std", at..at + 2);
     out
@@ -2290,26 +2288,35 @@ mod tests {
         assert_eq!(value_loss(0.25, 1.0, 0.0, &cfg), (0.28125, -0.75));
     }
 
+    /// A small learner's configuration, for tests that run real episodes.
+    fn small() -> MappoConfig {
+        MappoConfig {
+            hidden: vec![16],
+            critic_hidden: vec![16],
+            d_model: 8,
+            heads: 2,
+            ..MappoConfig::default()
+        }
+    }
+
+    /// `n` one-CAV environments on cross4 with `sim`.
+    fn cross4_envs(sim: hil_sim::config::SimConfig, n: usize) -> Vec<Env> {
+        let setup = hil_sim::episode::Setup::new(hil_sim::map::load("cross4").unwrap(), sim);
+        (0..n).map(|_| Env::new(&setup, 1).unwrap()).collect()
+    }
+
     #[test]
     fn value_clipping_is_anchored_where_the_critic_starts() {
         // Before the critic's first step every value is where the rollout's was, so one
         // minibatch of one epoch is the plain loss's step even with a tiny clip range — also in
         // the first update, where the return statistics move from nothing to the returns'.
         let cfg = MappoConfig {
-            hidden: vec![16],
-            critic_hidden: vec![16],
-            d_model: 8,
-            heads: 2,
             epochs: 1,
             minibatch: 1 << 20,
             critic_warmup_updates: 10,
-            ..MappoConfig::default()
+            ..small()
         };
-        let setup = hil_sim::episode::Setup::new(
-            hil_sim::map::load("cross4").unwrap(),
-            hil_sim::config::SimConfig::default(),
-        );
-        let mut envs = vec![Env::new(&setup, 1).unwrap(), Env::new(&setup, 1).unwrap()];
+        let mut envs = cross4_envs(hil_sim::config::SimConfig::default(), 2);
         let mut plain = Learner::new(cfg.clone(), None, 4);
         let mut clipped = Learner::new(
             MappoConfig {
@@ -2330,12 +2337,8 @@ mod tests {
     /// never moves and runs out of time.
     fn standing_learner(time_limit: TimeLimit) -> Learner {
         let cfg = MappoConfig {
-            hidden: vec![16],
-            critic_hidden: vec![16],
-            d_model: 8,
-            heads: 2,
             time_limit,
-            ..MappoConfig::default()
+            ..small()
         };
         let mut l = Learner::new(cfg, None, 9);
         for a in &mut l.actors {
@@ -2348,16 +2351,13 @@ mod tests {
 
     #[test]
     fn a_timeout_is_absorbing_or_a_bootstrapped_truncation() {
-        let mut sim = hil_sim::config::SimConfig::default();
-        sim.traffic.major_rate_vph = 0.0;
-        sim.traffic.minor_rate_vph = 0.0;
-        sim.pedestrians.rate_per_crosswalk_ph = 0.0;
-        sim.scenario.parked_share = 0.0;
-        sim.scenario.conflict_share = 0.0;
+        // A truly empty junction, and a 5 s limit.
+        let mut sim = hil_sim::config::SimConfig::default()
+            .with_traffic_scaled(0.0)
+            .with_clutter_scaled(0.0);
         sim.scenario.timeout_s = 5.0;
         let penalty = sim.reward.penalty as f32;
-        let setup = hil_sim::episode::Setup::new(hil_sim::map::load("cross4").unwrap(), sim);
-        let mut env = Env::new(&setup, 1).unwrap();
+        let mut env = cross4_envs(sim, 1).remove(0);
         let mut last = Vec::new();
         for tl in [TimeLimit::Terminal, TimeLimit::Bootstrap] {
             let l = standing_learner(tl);
@@ -2400,18 +2400,10 @@ mod tests {
     #[test]
     fn the_critic_warm_up_ends_on_explained_variance() {
         let cfg = MappoConfig {
-            hidden: vec![16],
-            critic_hidden: vec![16],
-            d_model: 8,
-            heads: 2,
             critic_warmup_updates: 50,
-            ..MappoConfig::default()
+            ..small()
         };
-        let setup = hil_sim::episode::Setup::new(
-            hil_sim::map::load("cross4").unwrap(),
-            hil_sim::config::SimConfig::default(),
-        );
-        let mut envs = vec![Env::new(&setup, 1).unwrap(), Env::new(&setup, 1).unwrap()];
+        let mut envs = cross4_envs(hil_sim::config::SimConfig::default(), 2);
         // A threshold that any critic meets: the actors start at the second update.
         let mut l = Learner::new(
             MappoConfig {
@@ -2442,48 +2434,40 @@ mod tests {
     #[test]
     fn an_update_reports_how_far_it_moved_each_tensor() {
         let cfg = MappoConfig {
-            hidden: vec![16],
-            critic_hidden: vec![16],
-            d_model: 8,
-            heads: 2,
             critic_warmup_updates: 0,
             final_log_std: None,
-            ..MappoConfig::default()
+            ..small()
         };
-        let setup = hil_sim::episode::Setup::new(
-            hil_sim::map::load("cross4").unwrap(),
-            hil_sim::config::SimConfig::default(),
-        );
-        let mut envs = vec![Env::new(&setup, 1).unwrap()];
+        let mut envs = cross4_envs(hil_sim::config::SimConfig::default(), 1);
         let mut l = Learner::new(cfg, None, 2);
         let ro = l.collect(&mut envs, 0);
         // The actor of the episode's CAV.
         let role = ro[0].transitions[0].role;
         let before = l.actors[role].params.data.clone();
         let st = l.update(&ro, 0.0);
-        let straight: Vec<&TensorChange> = st
+        let mine: Vec<&TensorChange> = st
             .tensors
             .iter()
             .filter(|t| t.actor == Role::ALL[role].name())
             .collect();
         // Every tensor of the weight file, then log σ.
         let file = l.actors[role].export(Role::Straight);
-        assert_eq!(straight.len(), file.tensors.len() + 1);
-        for (t, f) in straight.iter().zip(&file.tensors) {
+        assert_eq!(mine.len(), file.tensors.len() + 1);
+        for (t, f) in mine.iter().zip(&file.tensors) {
             assert_eq!(t.tensor, f.name.as_str());
         }
-        assert_eq!(straight.last().unwrap().tensor, "log_std");
+        assert_eq!(mine.last().unwrap().tensor, "log_std");
         // Each tensor's change, recomputed from the parameters.
         let after = &l.actors[role].params.data;
         let mut at = 0;
-        for (t, f) in straight.iter().zip(&file.tensors) {
+        for (t, f) in mine.iter().zip(&file.tensors) {
             let n = f.data.len();
             let want = rms((at..at + n).map(|i| f64::from(after[i]) - f64::from(before[i])));
             assert!(close(t.rms_change, want, 1e-12), "{}", t.tensor);
             at += n;
         }
         // The update trained: the head moved, and the zero-initialised output projection left 0.
-        let of = |name: &str| straight.iter().find(|t| t.tensor == name).unwrap();
+        let of = |name: &str| mine.iter().find(|t| t.tensor == name).unwrap();
         assert!(of("head.weight").rms_change > 0.0);
         assert!(of("attn.out.weight").rms_change > 0.0);
         assert!(st.critic_rms_change > 0.0);

@@ -129,23 +129,27 @@ struct Summary {
 /// field, so `{"data": {"bev": {"pos_noise_m": 0.2}}}` keeps the offline BEV's other defaults
 /// (its 0 false detections among them).
 fn read_config(path: Option<&Path>) -> anyhow::Result<OfflineConfig> {
-    let cfg: OfflineConfig = match path {
+    let cfg = match path {
         None => OfflineConfig::default(),
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("cannot read config {}", p.display()))?;
-            let over: serde_json::Value =
-                serde_json::from_str(&text).with_context(|| format!("config {}", p.display()))?;
-            if !over.is_object() {
-                anyhow::bail!("config {}: must be a JSON object {{…}}", p.display());
-            }
-            let mut v = serde_json::to_value(OfflineConfig::default())?;
-            overlay(&mut v, over);
-            serde_json::from_value(v).with_context(|| format!("config {}", p.display()))?
-        }
+        Some(p) => read_over(p, OfflineConfig::default())?,
     };
     validate_offline(&cfg)?;
     Ok(cfg)
+}
+
+/// The JSON object in file `p` laid over `base` ([`overlay`]), then read back, so every field
+/// the file does not name keeps `base`'s value; anything but an object is refused.
+fn read_over<T: Serialize + serde::de::DeserializeOwned>(p: &Path, base: T) -> anyhow::Result<T> {
+    let text = std::fs::read_to_string(p)
+        .with_context(|| format!("cannot read config {}", p.display()))?;
+    let over: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("config {}", p.display()))?;
+    if !over.is_object() {
+        anyhow::bail!("config {}: must be a JSON object {{…}}", p.display());
+    }
+    let mut v = serde_json::to_value(base)?;
+    overlay(&mut v, over);
+    serde_json::from_value(v).with_context(|| format!("config {}", p.display()))
 }
 
 fn validate_offline(cfg: &OfflineConfig) -> anyhow::Result<()> {
@@ -944,22 +948,11 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
     let started = Instant::now();
     // Taken before anything runs, so an edit during the run cannot mislabel it.
     let commit = commit();
-    let cfg: AllConfig = match &a.config {
+    // Over the preset (whose defaults differ from the stages' in places), so
+    // `{"offline": {"cql": {"lambda_bc": 1}}}` keeps its 5,000 steps.
+    let cfg = match &a.config {
         None => AllConfig::preset(a.preset),
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("cannot read config {}", p.display()))?;
-            let over: serde_json::Value =
-                serde_json::from_str(&text).with_context(|| format!("config {}", p.display()))?;
-            if !over.is_object() {
-                anyhow::bail!("config {}: must be a JSON object {{…}}", p.display());
-            }
-            // Over the preset (whose defaults differ from the stages' in places), so
-            // `{"offline": {"cql": {"lambda_bc": 1}}}` keeps its 5,000 steps.
-            let mut v = serde_json::to_value(AllConfig::preset(a.preset))?;
-            overlay(&mut v, over);
-            serde_json::from_value(v).with_context(|| format!("config {}", p.display()))?
-        }
+        Some(p) => read_over(p, AllConfig::preset(a.preset))?,
     };
     if !(1..=99).contains(&cfg.recordings) {
         anyhow::bail!("config field `recordings`: must be 1 to 99");
