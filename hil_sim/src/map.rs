@@ -9,7 +9,7 @@
 //!
 //! Conventions: x east, y north, m; headings counter-clockwise from +x; traffic keeps right.
 
-use runtime::geometry::{RouteMap, RoutePath, MAX_PATH_POINTS, MAX_ROUTES};
+use runtime::geometry::{RouteConflict, RouteMap, RoutePath, MAX_PATH_POINTS, MAX_ROUTES};
 use weights::Role;
 
 use crate::geom::{self, Polyline, P2};
@@ -338,7 +338,10 @@ impl Map {
                 .collect();
         let mut rm = RouteMap::new(&poly, self.approaches.len() as u32)
             .map_err(|e| bad(format!("junction polygon: {e}")))?;
-        for (entry, exit, i) in self.route_pairs() {
+        let pairs = self.route_pairs();
+        // Each route's arc-length scale: resampling shortens a curved path a little.
+        let mut scale = Vec::with_capacity(pairs.len());
+        for &(entry, exit, i) in &pairs {
             let m = &self.movements[i];
             let len = m.path.length();
             let r = m.path.resampled(2.0, MAX_PATH_POINTS);
@@ -357,6 +360,32 @@ impl Map {
             .map_err(|e| bad(format!("route {entry} -> {exit}: {e}")))?;
             rm.add_route(entry, exit, path)
                 .map_err(|e| bad(format!("route {entry} -> {exit}: {e}")))?;
+            scale.push((k, rl));
+        }
+        // The conflicts between the routes' movements, with the plant's right of way.
+        for (ia, &(ea, xa, ma)) in pairs.iter().enumerate() {
+            for (other, span_a, span_b, merge) in self.conflicts_of(ma) {
+                let Some(ib) = pairs.iter().position(|p| p.2 == other) else {
+                    continue;
+                };
+                if ib < ia {
+                    continue;
+                }
+                let (eb, xb, mb) = pairs[ib];
+                let on = |span: [f64; 2], (k, l): (f64, f32)| {
+                    let a = ((span[0] * k) as f32).clamp(0.0, l);
+                    [a, ((span[1] * k) as f32).clamp(a, l)]
+                };
+                let c = RouteConflict {
+                    a_span: on(span_a, scale[ia]),
+                    b_span: on(span_b, scale[ib]),
+                    a_yields: self.movements[ma].yields_to.contains(&mb),
+                    b_yields: self.movements[mb].yields_to.contains(&ma),
+                    merge,
+                };
+                rm.add_conflict((ea, xa), (eb, xb), c)
+                    .map_err(|e| bad(format!("conflict {ea} -> {xa} with {eb} -> {xb}: {e}")))?;
+            }
         }
         Ok(rm)
     }

@@ -180,9 +180,42 @@ fn check_map(m: &Map, continuous: bool) -> Vec<String> {
     let rm = m.route_map().expect("route map");
     assert_eq!(rm.approach_count() as usize, n);
     assert!(rm.contains([m.centre[0] as f32, m.centre[1] as f32]));
-    for (e, x, _) in m.route_pairs() {
+    let pairs = m.route_pairs();
+    for &(e, x, _) in &pairs {
         assert!(rm.route(e, x).is_some());
     }
+    // The runtime's conflict table holds every conflict between the routes' movements, with the
+    // plant's right of way, and nothing else.
+    let mut expected = 0;
+    for (ia, &(ea, xa, ma)) in pairs.iter().enumerate() {
+        let a = rm.route_index(ea, xa).unwrap();
+        for (ib, &(eb, xb, mb)) in pairs.iter().enumerate() {
+            let b = rm.route_index(eb, xb).unwrap();
+            let plant = m.conflicts_of(ma).find(|c| c.0 == mb);
+            let ours = rm.conflict(a, b);
+            assert_eq!(
+                plant.is_some(),
+                ours.is_some(),
+                "{}: {ea}->{xa} / {eb}->{xb}",
+                m.name
+            );
+            let (Some(p), Some(c)) = (plant, ours) else {
+                continue;
+            };
+            expected += usize::from(ia < ib);
+            assert_eq!(c.a_yields, m.movements[ma].yields_to.contains(&mb));
+            assert_eq!(c.b_yields, m.movements[mb].yields_to.contains(&ma));
+            assert_eq!(c.merge, p.3);
+            let route = rm.route_by_index(a).unwrap();
+            assert!(c.a_span[0] <= c.a_span[1] && c.a_span[1] <= route.length());
+            // Resampling changes arc lengths by at most a few per cent.
+            assert!(
+                (f64::from(c.a_span[0]) - p.1[0]).abs() <= 0.05 * p.1[0] + 0.5,
+                "{c:?} {p:?}"
+            );
+        }
+    }
+    assert_eq!(rm.conflicts().count(), expected, "{}", m.name);
     assert!(!continuous || kinks.is_empty(), "{kinks:#?}");
     kinks
 }

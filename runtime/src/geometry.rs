@@ -5,6 +5,10 @@
 //! [`JunctionGeometry`] is the trait the builder reads; [`RouteMap`] is a fixed-capacity
 //! implementation that any map source (hil_sim's built-in maps, a SUMO network, a surveyed
 //! junction) can fill at set-up time.
+//!
+//! A map also says where two routes' swept paths overlap and who gives way there
+//! ([`RouteConflict`]): the legal relation is the map's (a SUMO network's `<request>` table, the
+//! priority rules of a built-in map), so the runtime reads it instead of guessing it.
 
 use heapless::Vec as HVec;
 
@@ -14,6 +18,37 @@ pub const MAX_PATH_POINTS: usize = 64;
 pub const MAX_ROUTES: usize = 48;
 /// Most corners of the junction polygon.
 pub const MAX_POLYGON_POINTS: usize = 32;
+/// Most conflicts in one map. The busiest junction of the CARLA towns has 46 (Town07 169, 12
+/// routes); a map with more is refused at set-up ([`GeometryError::OverCapacity`]).
+pub const MAX_CONFLICTS: usize = 256;
+
+/// Where the swept paths of two routes `a` and `b` overlap, and who gives way there.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RouteConflict {
+    /// Arc-length interval on `a`'s centre line in which a car on `a` can touch a car on `b`, m.
+    pub a_span: [f32; 2],
+    /// The same on `b`'s centre line, m.
+    pub b_span: [f32; 2],
+    /// A car on `a` must give way to one on `b`.
+    pub a_yields: bool,
+    /// A car on `b` must give way to one on `a`.
+    pub b_yields: bool,
+    /// Both leave by the same exit lane (a merge rather than a crossing).
+    pub merge: bool,
+}
+
+impl RouteConflict {
+    /// The same conflict seen from `b`.
+    pub fn swapped(&self) -> RouteConflict {
+        RouteConflict {
+            a_span: self.b_span,
+            b_span: self.a_span,
+            a_yields: self.b_yields,
+            b_yields: self.a_yields,
+            merge: self.merge,
+        }
+    }
+}
 
 /// Where a point lies relative to a route's centre line.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -48,6 +83,15 @@ pub trait JunctionGeometry {
     fn route_by_index(&self, _k: usize) -> Option<&RoutePath> {
         None
     }
+    /// The index (for [`JunctionGeometry::route_by_index`]) of the route `entry → exit`.
+    fn route_index(&self, _entry: u8, _exit: u8) -> Option<usize> {
+        None
+    }
+    /// The conflict between routes `a` and `b` (indices), seen from `a` (its `a_span` lies on
+    /// route `a`); `None` if their paths do not meet (or the map has no conflict table).
+    fn conflict(&self, _a: usize, _b: usize) -> Option<RouteConflict> {
+        None
+    }
 }
 
 /// Why a route or map could not be built.
@@ -65,6 +109,12 @@ pub enum GeometryError {
     BadJunctionSpan,
     /// The same entry → exit route was added twice.
     DuplicateRoute,
+    /// A conflict names a route the map does not have.
+    UnknownRoute,
+    /// A conflict of a route with itself, or one given twice.
+    BadConflictPair,
+    /// A conflict's arc-length span is not `0 ≤ start ≤ end ≤ path length`.
+    BadConflictSpan,
 }
 
 impl core::fmt::Display for GeometryError {
@@ -78,6 +128,13 @@ impl core::fmt::Display for GeometryError {
                 "junction entry/exit arc lengths must satisfy 0 <= entry <= exit <= path length"
             }
             GeometryError::DuplicateRoute => "the same entry -> exit route was added twice",
+            GeometryError::UnknownRoute => "a conflict names a route the map does not have",
+            GeometryError::BadConflictPair => {
+                "a conflict pairs a route with itself, or the pair is given twice"
+            }
+            GeometryError::BadConflictSpan => {
+                "conflict spans must satisfy 0 <= start <= end <= path length"
+            }
         })
     }
 }
@@ -368,6 +425,10 @@ pub struct RouteMap {
     approaches: u32,
     polygon: HVec<[f32; 2], MAX_POLYGON_POINTS>,
     routes: HVec<(u8, u8, RoutePath), MAX_ROUTES>,
+    /// Conflicts as `(route a, route b, conflict)` with `a < b`.
+    conflicts: HVec<(u8, u8, RouteConflict), MAX_CONFLICTS>,
+    /// Per route pair, 1 + the conflict's index in `conflicts`, or 0.
+    conflict_at: [[u16; MAX_ROUTES]; MAX_ROUTES],
 }
 
 impl RouteMap {
@@ -396,6 +457,8 @@ impl RouteMap {
             approaches,
             polygon,
             routes: HVec::new(),
+            conflicts: HVec::new(),
+            conflict_at: [[0; MAX_ROUTES]; MAX_ROUTES],
         })
     }
 
@@ -412,6 +475,103 @@ impl RouteMap {
     /// All routes as `(entry, exit, path)`.
     pub fn routes(&self) -> impl Iterator<Item = (u8, u8, &RoutePath)> {
         self.routes.iter().map(|r| (r.0, r.1, &r.2))
+    }
+
+    /// Adds the conflict between the routes `a` and `b`, each given as `(entry, exit)` of a route
+    /// added before; `c.a_span` lies on `a`.
+    pub fn add_conflict(
+        &mut self,
+        a: (u8, u8),
+        b: (u8, u8),
+        c: RouteConflict,
+    ) -> Result<(), GeometryError> {
+        let ia = self
+            .route_index(a.0, a.1)
+            .ok_or(GeometryError::UnknownRoute)?;
+        let ib = self
+            .route_index(b.0, b.1)
+            .ok_or(GeometryError::UnknownRoute)?;
+        if ia == ib || self.conflict_at[ia][ib] != 0 {
+            return Err(GeometryError::BadConflictPair);
+        }
+        let within = |span: [f32; 2], path: &RoutePath| {
+            span.iter().all(|v| v.is_finite())
+                && 0.0 <= span[0]
+                && span[0] <= span[1]
+                && span[1] <= path.length()
+        };
+        if !within(c.a_span, &self.routes[ia].2) || !within(c.b_span, &self.routes[ib].2) {
+            return Err(GeometryError::BadConflictSpan);
+        }
+        let (lo, hi, c) = if ia < ib {
+            (ia, ib, c)
+        } else {
+            (ib, ia, c.swapped())
+        };
+        self.conflicts
+            .push((lo as u8, hi as u8, c))
+            .map_err(|_| GeometryError::OverCapacity)?;
+        let n = self.conflicts.len() as u16;
+        self.conflict_at[lo][hi] = n;
+        self.conflict_at[hi][lo] = n;
+        Ok(())
+    }
+
+    /// All conflicts as `((entry, exit) of a, (entry, exit) of b, conflict)`.
+    pub fn conflicts(&self) -> impl Iterator<Item = ((u8, u8), (u8, u8), &RouteConflict)> {
+        self.conflicts.iter().map(|(a, b, c)| {
+            let (ra, rb) = (&self.routes[*a as usize], &self.routes[*b as usize]);
+            ((ra.0, ra.1), (rb.0, rb.1), c)
+        })
+    }
+
+    /// Fills the conflict table from the geometry alone, for maps that come without one (the
+    /// runtime's synthetic junction): two routes from different entries conflict where their
+    /// centre lines come within `gap_m` of each other, and `yields(a, b)` says whether a car on
+    /// route `a = (entry, exit)` gives way to one on `b`. Spans are sampled every 0.25 m.
+    pub fn derive_conflicts(
+        &mut self,
+        gap_m: f32,
+        yields: impl Fn((u8, u8), (u8, u8)) -> bool,
+    ) -> Result<(), GeometryError> {
+        const STEP_M: f32 = 0.25;
+        for ia in 0..self.routes.len() {
+            for ib in ia + 1..self.routes.len() {
+                let (ea, xa, pa) = (self.routes[ia].0, self.routes[ia].1, &self.routes[ia].2);
+                let (eb, xb, pb) = (self.routes[ib].0, self.routes[ib].1, &self.routes[ib].2);
+                if ea == eb {
+                    continue;
+                }
+                let mut spans = (
+                    [f32::INFINITY, f32::NEG_INFINITY],
+                    [f32::INFINITY, f32::NEG_INFINITY],
+                );
+                let n = (pa.length() / STEP_M) as usize;
+                for k in 0..=n {
+                    let s = (k as f32 * STEP_M).min(pa.length());
+                    let (p, _) = pa.point_at(s);
+                    let q = pb.project(p);
+                    let (near, _) = pb.point_at(q.s);
+                    let d = ((near[0] - p[0]).powi(2) + (near[1] - p[1]).powi(2)).sqrt();
+                    if d <= gap_m {
+                        spans.0 = [spans.0[0].min(s), spans.0[1].max(s)];
+                        spans.1 = [spans.1[0].min(q.s), spans.1[1].max(q.s)];
+                    }
+                }
+                if spans.0[0] > spans.0[1] {
+                    continue;
+                }
+                let c = RouteConflict {
+                    a_span: spans.0,
+                    b_span: spans.1,
+                    a_yields: yields((ea, xa), (eb, xb)),
+                    b_yields: yields((eb, xb), (ea, xa)),
+                    merge: xa == xb,
+                };
+                self.add_conflict((ea, xa), (eb, xb), c)?;
+            }
+        }
+        Ok(())
     }
 
     /// The junction polygon.
@@ -464,6 +624,16 @@ impl JunctionGeometry for RouteMap {
 
     fn route_by_index(&self, k: usize) -> Option<&RoutePath> {
         self.routes.get(k).map(|r| &r.2)
+    }
+
+    fn route_index(&self, entry: u8, exit: u8) -> Option<usize> {
+        self.routes.iter().position(|r| r.0 == entry && r.1 == exit)
+    }
+
+    fn conflict(&self, a: usize, b: usize) -> Option<RouteConflict> {
+        let at = *self.conflict_at.get(a)?.get(b)?;
+        let &(lo, _, c) = self.conflicts.get(usize::from(at).checked_sub(1)?)?;
+        Some(if usize::from(lo) == a { c } else { c.swapped() })
     }
 }
 
@@ -625,6 +795,47 @@ mod tests {
             RoutePath::new(&many, 0.0, 0.0),
             Err(GeometryError::OverCapacity)
         );
+    }
+
+    #[test]
+    fn conflicts_are_looked_up_from_either_route() {
+        let map = crate::synthetic::cross_map();
+        let idx = |e, x| map.route_index(e, x).unwrap();
+        let role = |e, x| crate::synthetic::cross_role(e, x).unwrap();
+        // Approach 0's straight crosses approach 1's straight, inside the junction on both; the
+        // minor road (1) gives way.
+        let (a, b) = (idx(0, 2), idx(1, 3));
+        let c = map.conflict(a, b).unwrap();
+        let pa = map.route_by_index(a).unwrap();
+        let pb = map.route_by_index(b).unwrap();
+        assert!(
+            pa.s_entry() <= c.a_span[0] && c.a_span[1] <= pa.s_exit(),
+            "{c:?}"
+        );
+        assert!(
+            pb.s_entry() <= c.b_span[0] && c.b_span[1] <= pb.s_exit(),
+            "{c:?}"
+        );
+        assert!(!c.a_yields && c.b_yields && !c.merge);
+        assert_eq!(map.conflict(b, a).unwrap(), c.swapped());
+        // A left turn gives way to the oncoming straight on the same road.
+        assert_eq!(role(0, 3), weights::Role::Left);
+        let l = map.conflict(idx(0, 3), idx(2, 0)).unwrap();
+        assert!(l.a_yields && !l.b_yields, "{l:?}");
+        // Opposite straights and routes from one entry do not conflict; two routes into one exit
+        // merge.
+        assert_eq!(map.conflict(idx(0, 2), idx(2, 0)), None);
+        assert_eq!(map.conflict(idx(0, 2), idx(0, 1)), None);
+        assert!(map.conflict(idx(0, 2), idx(3, 2)).unwrap().merge);
+        assert_eq!(map.conflict(a, a), None);
+        assert_eq!(map.conflict(a, MAX_ROUTES + 5), None);
+        // Every conflict of the table, from both sides.
+        let n = map.conflicts().count();
+        let seen = (0..map.route_count())
+            .flat_map(|i| (0..map.route_count()).map(move |j| (i, j)))
+            .filter(|&(i, j)| map.conflict(i, j).is_some())
+            .count();
+        assert_eq!(seen, 2 * n);
     }
 
     #[test]

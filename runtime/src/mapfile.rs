@@ -1,26 +1,32 @@
 //! The junction map file `rsu serve --map FILE` reads: a [`RouteMap`] with its map id, as JSON.
 //!
 //! The runtime does not know any map source; whoever surveys the junction (in SIL, hil_sim:
-//! `hil-sim export-map --map M --out FILE`) writes this file. Format `rsu-map/1`:
+//! `hil-sim export-map --map M --out FILE`) writes this file. Format `rsu-map/2`:
 //!
 //! ```json
-//! { "format": "rsu-map/1", "map_id": 1234, "name": "cross4", "approaches": 4,
+//! { "format": "rsu-map/2", "map_id": 1234, "name": "cross4", "approaches": 4,
 //!   "area": [[x, y], ...],
 //!   "routes": [ { "entry": 0, "exit": 2, "s_entry": 40.1, "s_exit": 65.3,
-//!                 "points": [[x, y], ...] }, ... ] }
+//!                 "points": [[x, y], ...] }, ... ],
+//!   "conflicts": [ { "a": [0, 2], "b": [1, 3], "a_span": [41.0, 47.2], "b_span": [40.5, 46.9],
+//!                    "a_yields": false, "b_yields": true, "merge": false }, ... ] }
 //! ```
 //!
 //! Map frame in metres (x east, y north); `area` is the junction polygon; each route is the
 //! centre line from the start of the control zone to the end of the exit lane, with the arc
-//! lengths where it enters and leaves the junction. Frames whose `map_id` differs from the
-//! file's are refused by the service (they are of another junction). Unknown fields are errors.
+//! lengths where it enters and leaves the junction. Each conflict names two routes by
+//! `[entry, exit]`, the arc-length interval on each in which cars on them can touch, and who gives
+//! way there ([`RouteConflict`]); the observation's right-of-way features come from it. Frames
+//! whose `map_id` differs from the file's are refused by the service (they are of another
+//! junction). Unknown fields are errors. A `rsu-map/1` file (no conflicts) is refused with a
+//! message to export it again.
 
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::{GeometryError, RouteMap, RoutePath};
+use crate::geometry::{GeometryError, RouteConflict, RouteMap, RoutePath};
 
 /// The format tag this version reads and writes.
-pub const FORMAT: &str = "rsu-map/1";
+pub const FORMAT: &str = "rsu-map/2";
 
 /// One route of a map file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -36,6 +42,26 @@ pub struct RouteEntry {
     pub s_exit: f32,
     /// Centre line, m.
     pub points: Vec<[f32; 2]>,
+}
+
+/// One conflict of a map file (see [`RouteConflict`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConflictEntry {
+    /// The first route, `[entry, exit]`.
+    pub a: [u8; 2],
+    /// The second route.
+    pub b: [u8; 2],
+    /// Arc-length interval on `a`, m.
+    pub a_span: [f32; 2],
+    /// Arc-length interval on `b`, m.
+    pub b_span: [f32; 2],
+    /// A car on `a` gives way to one on `b`.
+    pub a_yields: bool,
+    /// A car on `b` gives way to one on `a`.
+    pub b_yields: bool,
+    /// Both leave by the same exit lane.
+    pub merge: bool,
 }
 
 /// A map file's contents.
@@ -54,6 +80,8 @@ pub struct MapFile {
     pub area: Vec<[f32; 2]>,
     /// Routes.
     pub routes: Vec<RouteEntry>,
+    /// Where routes meet, and who gives way.
+    pub conflicts: Vec<ConflictEntry>,
 }
 
 /// Why a map file was refused.
@@ -76,6 +104,13 @@ pub enum MapFileError {
         /// What is wrong.
         error: GeometryError,
     },
+    /// Conflict `index` is bad.
+    Conflict {
+        /// Position in `conflicts`.
+        index: usize,
+        /// What is wrong.
+        error: GeometryError,
+    },
     /// The file has no routes.
     NoRoutes,
 }
@@ -84,6 +119,11 @@ impl core::fmt::Display for MapFileError {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         match self {
             MapFileError::Json(e) => write!(f, "map file: {e}"),
+            MapFileError::Format(v) if v == "rsu-map/1" => write!(
+                f,
+                "map file: format is \"rsu-map/1\", which has no conflict table; this runtime \
+                 reads {FORMAT:?}: export the map again (hil-sim export-map)"
+            ),
             MapFileError::Format(v) => {
                 write!(
                     f,
@@ -97,6 +137,9 @@ impl core::fmt::Display for MapFileError {
                 exit,
                 error,
             } => write!(f, "map file: route {index} ({entry} -> {exit}): {error}"),
+            MapFileError::Conflict { index, error } => {
+                write!(f, "map file: conflict {index}: {error}")
+            }
             MapFileError::NoRoutes => f.write_str("map file: no routes"),
         }
     }
@@ -123,11 +166,33 @@ impl MapFile {
                     points: p.points().to_vec(),
                 })
                 .collect(),
+            conflicts: map
+                .conflicts()
+                .map(|(a, b, c)| ConflictEntry {
+                    a: [a.0, a.1],
+                    b: [b.0, b.1],
+                    a_span: c.a_span,
+                    b_span: c.b_span,
+                    a_yields: c.a_yields,
+                    b_yields: c.b_yields,
+                    merge: c.merge,
+                })
+                .collect(),
         }
     }
 
     /// Reads and checks a file's text.
     pub fn parse(text: &str) -> Result<MapFile, MapFileError> {
+        // The format first, so that an old file gets its own message rather than a missing field.
+        #[derive(Deserialize)]
+        struct Tag {
+            format: String,
+        }
+        if let Ok(tag) = serde_json::from_str::<Tag>(text) {
+            if tag.format != FORMAT {
+                return Err(MapFileError::Format(tag.format));
+            }
+        }
         let file: MapFile = serde_json::from_str(text).map_err(MapFileError::Json)?;
         if file.format != FORMAT {
             return Err(MapFileError::Format(file.format));
@@ -151,6 +216,17 @@ impl MapFile {
             };
             let path = RoutePath::new(&r.points, r.s_entry, r.s_exit).map_err(bad)?;
             map.add_route(r.entry, r.exit, path).map_err(bad)?;
+        }
+        for (index, c) in self.conflicts.iter().enumerate() {
+            let conflict = RouteConflict {
+                a_span: c.a_span,
+                b_span: c.b_span,
+                a_yields: c.a_yields,
+                b_yields: c.b_yields,
+                merge: c.merge,
+            };
+            map.add_conflict((c.a[0], c.a[1]), (c.b[0], c.b[1]), conflict)
+                .map_err(|error| MapFileError::Conflict { index, error })?;
         }
         Ok(map)
     }
@@ -179,7 +255,8 @@ mod tests {
     fn bad_files_get_specific_errors() {
         let good = MapFile::of(&synthetic::cross_map(), 1, "x", 4);
         let text = good.to_json();
-        let e = MapFile::parse(&text.replace("rsu-map/1", "rsu-map/9")).unwrap_err();
+        assert!(!good.conflicts.is_empty());
+        let e = MapFile::parse(&text.replace("rsu-map/2", "rsu-map/9")).unwrap_err();
         assert!(
             matches!(e, MapFileError::Format(ref v) if v == "rsu-map/9"),
             "{e}"
@@ -227,6 +304,45 @@ mod tests {
                 ..
             }
         ));
+        // A version-1 file (no conflicts) gets told to export the map again.
+        let mut v1: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v1["format"] = "rsu-map/1".into();
+        v1.as_object_mut().unwrap().remove("conflicts");
+        let e = MapFile::parse(&v1.to_string()).unwrap_err();
+        assert!(matches!(e, MapFileError::Format(_)), "{e}");
+        assert!(e.to_string().contains("export the map again"), "{e}");
+        // Conflicts: an unknown route, a route with itself, a pair twice, a span off the path.
+        let conflict_error = |edit: &dyn Fn(&mut MapFile)| {
+            let mut f = good.clone();
+            edit(&mut f);
+            match MapFile::parse(&f.to_json()).unwrap_err() {
+                MapFileError::Conflict { error, .. } => error,
+                e => panic!("not a conflict error: {e}"),
+            }
+        };
+        assert_eq!(
+            conflict_error(&|f| f.conflicts[0].a = [0, 0]),
+            GeometryError::UnknownRoute
+        );
+        assert_eq!(
+            conflict_error(&|f| f.conflicts[0].b = f.conflicts[0].a),
+            GeometryError::BadConflictPair
+        );
+        assert_eq!(
+            conflict_error(&|f| {
+                let mut c = f.conflicts[0].clone();
+                std::mem::swap(&mut c.a, &mut c.b);
+                f.conflicts.push(c);
+            }),
+            GeometryError::BadConflictPair
+        );
+        for span in [[5.0, 4.0], [-1.0, 2.0], [0.0, 1e6]] {
+            assert_eq!(
+                conflict_error(&|f| f.conflicts[0].b_span = span),
+                GeometryError::BadConflictSpan,
+                "{span:?}"
+            );
+        }
         let mut f = good;
         f.routes.clear();
         assert!(matches!(

@@ -29,7 +29,8 @@ pub fn cross_role(entry: u8, exit: u8) -> Option<Role> {
 }
 
 /// A 4-way junction, one lane each way, `2 × HALF_WIDTH_M` across, with the 12 movements
-/// (left, straight, right from each approach; no U-turns).
+/// (left, straight, right from each approach; no U-turns) and their conflicts
+/// ([`cross_yields`]).
 pub fn cross_map() -> RouteMap {
     let r = HALF_WIDTH_M;
     let area = [[r, r], [-r, r], [-r, -r], [r, -r]];
@@ -47,7 +48,25 @@ pub fn cross_map() -> RouteMap {
             }
         }
     }
+    if let Err(e) = map.derive_conflicts(CONFLICT_GAP_M, cross_yields) {
+        unreachable!("the synthetic conflicts are valid: {e}");
+    }
     map
+}
+
+/// Centre lines closer than this conflict on the synthetic junction, m (two 2 m wide cars and
+/// half a metre between them).
+pub const CONFLICT_GAP_M: f32 = 2.5;
+
+/// Right of way on the synthetic junction: approaches 0 and 2 (east and west) are the major
+/// road; a minor-road car gives way to a major-road one, and between equal roads a left turn
+/// gives way to the others.
+pub fn cross_yields(a: (u8, u8), b: (u8, u8)) -> bool {
+    let major = |entry: u8| entry % 2 == 0;
+    if major(a.0) != major(b.0) {
+        return !major(a.0);
+    }
+    cross_role(a.0, a.1) == Some(Role::Left) && cross_role(b.0, b.1) != Some(Role::Left)
 }
 
 fn cross_path(entry: u8, exit: u8) -> RoutePath {
