@@ -30,14 +30,14 @@ import onnx
 import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
-# --- Observation layout (runtime/src/obs.rs, version 1) ------------------------------------------
+# --- Observation layout (runtime/src/obs.rs, version 2) ------------------------------------------
 
-OBS_DIM = 123
+OBS_DIM = 179
 CORE = range(0, 12)
-VEH_AT, VEH_DIM, K_VEH = 12, 10, 8
-PED_AT, PED_DIM, P_PED = 92, 6, 4
-ROLE = range(116, 119)
-CTX = range(119, 123)
+VEH_AT, VEH_DIM, K_VEH = 12, 17, 8
+PED_AT, PED_DIM, P_PED = 148, 6, 4
+ROLE = range(172, 175)
+CTX = range(175, 179)
 EGO_INDICES = [*CORE, *ROLE, *CTX]  # ego token = o_core ‖ o_role ‖ o_ctx
 EGO_DIM = len(EGO_INDICES)  # 19
 PRESENT_INDICES = [VEH_AT + VEH_DIM * k for k in range(K_VEH)] + [PED_AT + PED_DIM * p for p in range(P_PED)]
@@ -241,7 +241,7 @@ class GraphBuilder:
 
 
 def build_policy_model(wf: WeightFile) -> onnx.ModelProto:
-    """The FORMAT.md forward pass. Input `obs` [B, 123]; output `action` [B, 2].
+    """The FORMAT.md forward pass. Input `obs` [B, 179]; output `action` [B, 2].
 
     The tokens and the mask are derived from `obs` inside the graph (as `rsu forward` does from the
     same flat observation), so both sides take the same input.

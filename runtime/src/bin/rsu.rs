@@ -64,8 +64,8 @@ enum Command {
     },
     /// Time observation + policy ticks for N CAVs on a synthetic busy frame.
     Bench(BenchArgs),
-    /// Run one policy on raw observations: IN holds rows of 123 little-endian f32, OUT gets rows
-    /// of 2 (acceleration, steering rate).
+    /// Run one policy on raw observations: IN holds rows of 179 little-endian f32 (the
+    /// observation layout, v2), OUT gets rows of 2 (acceleration, steering rate).
     Forward {
         /// The .rsuw file.
         #[arg(long)]
