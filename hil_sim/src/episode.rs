@@ -56,6 +56,18 @@ pub enum Outcome {
     Timeout,
 }
 
+impl Outcome {
+    /// Its name in summaries: `success`, `collision`, `off_road`, `timeout`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Outcome::Success => "success",
+            Outcome::Collision => "collision",
+            Outcome::OffRoad => "off_road",
+            Outcome::Timeout => "timeout",
+        }
+    }
+}
+
 /// The collision that ended an episode.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct CollisionInfo {
@@ -99,6 +111,33 @@ impl CollisionInfo {
     }
 }
 
+/// Where on its route a CAV was.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Place {
+    /// Before the junction area.
+    Approach,
+    /// Inside it.
+    Junction,
+    /// After it.
+    Exit,
+}
+
+/// The CAV whose failure ended an episode: the CAV party of a collision, the first CAV off the
+/// road, or the first one out of time.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct FailedCav {
+    /// Its role.
+    pub role: &'static str,
+    /// Where it was (`None` if it was no longer, or not yet, on the map).
+    pub place: Option<Place>,
+    /// Its speed then, m/s.
+    pub speed_mps: f64,
+    /// In a collision: whether the other party's centre lay ahead of the CAV (within ±45° of its
+    /// heading), so that the CAV ran into it rather than being hit.
+    pub other_ahead: Option<bool>,
+}
+
 /// The result of one episode.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct EpisodeResult {
@@ -108,6 +147,8 @@ pub struct EpisodeResult {
     pub outcome: Outcome,
     /// The collision, if any.
     pub collision: Option<CollisionInfo>,
+    /// The CAV that failed, if a CAV did.
+    pub failed_cav: Option<FailedCav>,
     /// Travel time of every CAV that got through, s.
     pub travel_times: Vec<f64>,
     /// Smallest TTC of any CAV in its control zone, s.
@@ -418,6 +459,63 @@ pub fn run_inspect(
             speeds: [pa.2, pb.2],
         }
     });
+    let failed_n = match outcome {
+        Outcome::Success => None,
+        Outcome::Collision => world.collision.and_then(|c| {
+            world
+                .cavs
+                .iter()
+                .position(|s| s.id == Some(c.a) || s.id == Some(c.b))
+        }),
+        Outcome::OffRoad => world.cavs.iter().position(|c| c.off_road),
+        Outcome::Timeout => world.cavs.iter().position(|c| c.exited_at.is_none()),
+    };
+    let failed_cav = failed_n.map(|n| {
+        let c = &world.cavs[n];
+        let role = map.movements[c.movement].turn.role().name();
+        match c
+            .id
+            .and_then(|id| world.vehicles.iter().find(|v| v.id == id))
+        {
+            Some(v) => {
+                let m = &map.movements[v.movement];
+                let place = if v.s < m.s_entry {
+                    Place::Approach
+                } else if v.s <= m.s_exit {
+                    Place::Junction
+                } else {
+                    Place::Exit
+                };
+                let other_ahead = world.collision.map(|col| {
+                    let other = if Some(col.a) == c.id { col.b } else { col.a };
+                    let at = world
+                        .vehicles
+                        .iter()
+                        .find(|o| o.id == other)
+                        .map(|o| o.k.pos)
+                        .or_else(|| world.peds.iter().find(|p| p.id == other).map(|p| p.pos))
+                        .or_else(|| world.parked.iter().find(|p| p.0 == other).map(|p| p.1.c));
+                    at.is_some_and(|p| {
+                        let d = crate::geom::sub(p, v.k.pos);
+                        let ahead = crate::geom::dot(d, crate::geom::unit(v.k.heading));
+                        ahead > crate::geom::norm(d) * std::f64::consts::FRAC_1_SQRT_2
+                    })
+                });
+                FailedCav {
+                    role,
+                    place: Some(place),
+                    speed_mps: v.k.speed,
+                    other_ahead,
+                }
+            }
+            None => FailedCav {
+                role,
+                place: None,
+                speed_mps: 0.0,
+                other_ahead: None,
+            },
+        }
+    });
     let mut travel = Vec::new();
     let (mut min_ttc, mut max_jerk, mut jsq, mut jn) = (f64::INFINITY, 0.0f64, 0.0, 0u32);
     for c in &world.cavs {
@@ -433,6 +531,7 @@ pub fn run_inspect(
         seed,
         outcome,
         collision,
+        failed_cav,
         travel_times: travel,
         min_ttc,
         max_jerk,
@@ -751,11 +850,40 @@ pub fn summary(
             serde_json::Value::Null
         }
     };
+    // The failed CAVs by outcome × role, and by outcome × place (standing: below 0.5 m/s).
+    let mut by_role = std::collections::BTreeMap::<String, u64>::new();
+    let mut by_place = std::collections::BTreeMap::<String, u64>::new();
+    for r in results {
+        let Some(f) = r.failed_cav else { continue };
+        let what = r.outcome.name();
+        *by_role.entry(format!("{what}/{}", f.role)).or_default() += 1;
+        let place = match f.place {
+            Some(Place::Approach) => "approach",
+            Some(Place::Junction) => "junction",
+            Some(Place::Exit) => "exit",
+            None => "gone",
+        };
+        let motion = if f.speed_mps < 0.5 {
+            "standing"
+        } else {
+            "moving"
+        };
+        let hit = match f.other_ahead {
+            Some(true) => "/ran_into",
+            Some(false) => "/was_hit",
+            None => "",
+        };
+        *by_place
+            .entry(format!("{what}/{place}/{motion}{hit}"))
+            .or_default() += 1;
+    }
     let failure_kinds = serde_json::json!({
         "collision": collisions,
         "collision_by_pair": pairs,
         "off_road": off_road,
         "timeout": timeouts,
+        "cav_by_role": by_role,
+        "cav_by_place": by_place,
     });
     serde_json::json!({
         "map": setup.map.name,
@@ -815,6 +943,7 @@ mod tests {
                 non_yielding: [None, None],
                 speeds: [5.0, 5.0],
             }),
+            failed_cav: None,
             travel_times: Vec::new(),
             min_ttc: f64::INFINITY,
             max_jerk: 0.0,

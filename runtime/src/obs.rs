@@ -32,7 +32,10 @@
 //! | 9 | `dist_to_exit` | arc length to where the route leaves the junction; negative once out | m | / 50 |
 //! | 10 | `junction_occupancy` | other road users inside the junction area | count | / 4 |
 //! | 11 | `curvature_ahead` | route heading change over the next 10 m | rad | / (π/2) |
-//! | **o_veh**, k = 0…7, nearest first, at `12 + 17k` | | | | |
+//! | 12 | `lead_present` | 1 if a vehicle is ahead on the ego's route within 100 m (below) | – | – |
+//! | 13 | `lead_gap` | bumper-to-bumper gap to it along the route (0 if none) | m | / 50 |
+//! | 14 | `lead_rel_speed` | its speed along the route minus the ego's (0 if none) | m/s | / 15 |
+//! | **o_veh**, k = 0…7, nearest first, at `15 + 17k` | | | | |
 //! | +0 | `present` | 1 if the slot holds a vehicle, else 0 | – | – |
 //! | +1 | `rel_x` | position, ego frame | m | / 50 |
 //! | +2 | `rel_y` | position, ego frame | m | / 50 |
@@ -50,7 +53,7 @@
 //! | +14 | `ego_to_conflict` | ego's arc length to where the conflict starts; negative inside | m | / 50 |
 //! | +15 | `other_to_conflict` | its arc length to where the conflict starts on its route | m | / 50 |
 //! | +16 | `other_eta` | its time to the conflict at its speed (0 once in it), at most 10 s | s | / 5 |
-//! | **o_ped**, p = 0…3, nearest first, at `148 + 6p` | | | | |
+//! | **o_ped**, p = 0…3, nearest first, at `151 + 6p` | | | | |
 //! | +0 | `present` | 1 if the slot holds a pedestrian | – | – |
 //! | +1 | `distance` | distance from the ego centre | m | / 30 |
 //! | +2 | `bearing_sin` | sin of its bearing in the ego frame | – | – |
@@ -58,12 +61,17 @@
 //! | +4 | `speed` | walking speed | m/s | / 2 |
 //! | +5 | `closing_speed` | rate at which the distance shrinks (relative velocity) | m/s | / 2 |
 //! | **o_role** | | | | |
-//! | 172–174 | `left`, `straight`, `right` | one-hot of the CAV's role | – | – |
+//! | 175–177 | `left`, `straight`, `right` | one-hot of the CAV's role | – | – |
 //! | **o_ctx** | | | | |
-//! | 175 | `cav_count` | CAVs in the frame | count | / 8 |
-//! | 176 | `road_users` | objects in the frame | count | / 64 |
-//! | 177 | `junction_radius` | radius covering the junction area | m | / 30 |
-//! | 178 | `approaches` | roads meeting at the junction | count | / 4 |
+//! | 178 | `cav_count` | CAVs in the frame | count | / 8 |
+//! | 179 | `road_users` | objects in the frame | count | / 64 |
+//! | 180 | `junction_radius` | radius covering the junction area | m | / 30 |
+//! | 181 | `approaches` | roads meeting at the junction | count | / 4 |
+//!
+//! **The leader** (12–14) is the nearest vehicle ahead in the ego's lane: its centre within
+//! 1.6 m of the ego route's centre line, ahead of the ego along it, heading within 0.6 rad of the
+//! line's. The vehicle slots hold it too, but at whichever slot its distance gives, among the
+//! oncoming and crossing traffic; these three keep car following in fixed places.
 //!
 //! **Right of way** (+10 … +16) comes from the map's conflict table
 //! ([`JunctionGeometry::conflict`]): where the ego's route and another's meet, and who gives way
@@ -97,7 +105,7 @@
 
 use core::fmt;
 
-use crate::geometry::{wrap_angle, JunctionGeometry};
+use crate::geometry::{wrap_angle, JunctionGeometry, RoutePath};
 use crate::wire::{BevFrame, BevObject, ObjectClass, MAX_CAVS, MAX_OBJECTS};
 
 /// Vehicle slots (K nearest vehicles).
@@ -105,7 +113,7 @@ pub const K_VEH: usize = 8;
 /// Pedestrian slots (P nearest pedestrians).
 pub const P_PED: usize = 4;
 /// Length of `o_core`.
-pub const CORE_DIM: usize = 12;
+pub const CORE_DIM: usize = 15;
 /// Features per vehicle slot.
 pub const VEH_DIM: usize = 17;
 /// Features per pedestrian slot.
@@ -147,6 +155,10 @@ const MATCH_IN_JUNCTION_M: f32 = 1.6;
 const MATCH_RAD: f32 = crate::safety::ROUTE_MATCH_RAD;
 /// Most routes considered per vehicle.
 const MAX_MATCHES: usize = 3;
+/// A leader is within this of the ego route's centre line, m ...
+const LEAD_LATERAL_M: f32 = 1.6;
+/// ... and at most this far ahead, m (centre to centre, along the route).
+const LEAD_RANGE_M: f32 = 100.0;
 /// The time to a conflict is capped at this, s ...
 const ETA_CAP_S: f32 = 10.0;
 /// ... and normalised by this.
@@ -156,7 +168,7 @@ const ETA_NORM_S: f32 = 5.0;
 /// [`LAYOUT_HASH`]; change a slot and both change.
 pub const LAYOUT_DESCRIPTION: &str = "rsu-obs v2;\
 core:speed,pos_x,pos_y,heading_sin,heading_cos,heading_err_sin,cross_track,steering,\
-dist_to_junction,dist_to_exit,junction_occupancy,curvature_ahead;\
+dist_to_junction,dist_to_exit,junction_occupancy,curvature_ahead,lead_present,lead_gap,lead_rel_speed;\
 veh[8]:present,rel_x,rel_y,rel_vx,rel_vy,rel_heading_sin,rel_heading_cos,length,width,is_cav,\
 conflict,has_priority,gives_way,merge,ego_to_conflict,other_to_conflict,other_eta;\
 ped[4]:present,distance,bearing_sin,bearing_cos,speed,closing_speed;\
@@ -685,6 +697,11 @@ pub fn build(
     v[9] = (route.s_exit() - proj.s) / D_NORM;
     v[10] = occupancy as f32 / 4.0;
     v[11] = ahead / core::f32::consts::FRAC_PI_2;
+    if let Some((gap, rel_speed)) = leader(objects, ego_i, route, proj.s) {
+        v[12] = 1.0;
+        v[13] = gap / D_NORM;
+        v[14] = rel_speed / V_NORM;
+    }
 
     // o_veh and o_ped: nearest first.
     let mut veh = Nearest::<K_VEH>::new();
@@ -751,6 +768,37 @@ pub fn build(
         *x = clip(*x);
     }
     Ok(())
+}
+
+/// The nearest vehicle ahead of the ego (object `ego_i`, at arc length `s_e` of its route) in
+/// its lane, as (bumper-to-bumper gap, speed along the route minus the ego's); see the module's
+/// "The leader".
+fn leader(objects: &[BevObject], ego_i: usize, route: &RoutePath, s_e: f32) -> Option<(f32, f32)> {
+    let ego = &objects[ego_i];
+    let ego_along = ego.vx * ego.heading.cos() + ego.vy * ego.heading.sin();
+    let mut best: Option<(f32, f32, f32)> = None;
+    for (i, o) in objects.iter().enumerate() {
+        if i == ego_i
+            || o.class() == Some(ObjectClass::Pedestrian)
+            || !route.may_be_within([o.x, o.y], LEAD_LATERAL_M)
+        {
+            continue;
+        }
+        let q = route.project([o.x, o.y]);
+        let ahead = q.s - s_e;
+        if q.lateral.abs() > LEAD_LATERAL_M
+            || ahead <= 0.0
+            || ahead > LEAD_RANGE_M
+            || wrap_angle(o.heading - q.heading).abs() > MATCH_RAD
+            || best.is_some_and(|b| ahead >= b.0)
+        {
+            continue;
+        }
+        let along = o.vx * q.heading.cos() + o.vy * q.heading.sin();
+        let gap = ahead - (ego.length + o.length) / 2.0;
+        best = Some((ahead, gap, along - ego_along));
+    }
+    best.map(|b| (b.1, b.2))
 }
 
 /// The routes vehicle `o` may be on, as `(route index, arc length on it)`, nearest first: its
@@ -860,7 +908,7 @@ mod tests {
         }
         assert_eq!(count, OBS_DIM);
         assert_eq!(EGO_DIM + K_VEH * VEH_DIM + P_PED * PED_DIM, OBS_DIM);
-        assert_eq!((PED_AT, ROLE_AT, CTX_AT, OBS_DIM), (148, 172, 175, 179));
+        assert_eq!((PED_AT, ROLE_AT, CTX_AT, OBS_DIM), (151, 175, 178, 182));
         assert_eq!(KNOWN_LAYOUTS.last(), Some(&(LAYOUT_VERSION, LAYOUT_HASH)));
         assert!(KNOWN_LAYOUTS.iter().filter(|l| l.1 == LAYOUT_HASH).count() == 1);
         assert_eq!(LAYOUT_HASH, fnv1a(LAYOUT_DESCRIPTION.as_bytes()));
@@ -952,6 +1000,10 @@ mod tests {
         );
         assert!(o.values[9] > o.values[8]);
         assert!(close(o.values[11], 0.0), "straight route");
+        // The standing car ahead is the leader: 10 m centre to centre, two half lengths less.
+        assert_eq!(o.values[12], 1.0);
+        assert!(close(o.values[13], (10.0 - 4.5) / 50.0), "{}", o.values[13]);
+        assert!(close(o.values[14], -7.5 / 15.0), "{}", o.values[14]);
         let v0 = o.veh(0);
         assert_eq!(v0[0], 1.0);
         assert!(close(v0[1], 10.0 / 50.0) && close(v0[2], 0.0));
@@ -1049,8 +1101,10 @@ mod tests {
         assert!(close(m[14], (c.a_span[0] - s_e) / 50.0), "{m:?}");
         assert!(close(m[15], (c.b_span[0] - s_o) / 50.0), "{m:?}");
         assert!(close(m[16], (c.b_span[0] - s_o) / 10.0 / 5.0), "{m:?}");
-        // The same route: no conflict.
+        // The same route: no conflict. Behind the ego, it is no leader; crossing, neither is
+        // the major-road car.
         assert_eq!(&slot(3)[10..], &[0.0; 7]);
+        assert_eq!(&o.values[12..15], &[0.0; 3]);
         // A car on the west arm's lane, before the junction, may go any of three ways: the
         // conflict it reaches first counts (here a crossing, not the merge of its right turn).
         let mm = slot(4);

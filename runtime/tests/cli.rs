@@ -173,6 +173,15 @@ fn inspect_names_the_problem_of_each_kind_of_bad_file() {
             "observation layout hash",
         ),
         (
+            "layout v1",
+            reseal({
+                let mut b = good.clone();
+                b[24..32].copy_from_slice(&runtime::obs::LAYOUT_HASH_V1.to_le_bytes());
+                b
+            }),
+            "trained on observation layout v1 (hash 6cfd3165c26893ff)",
+        ),
+        (
             "dims",
             reseal({
                 let mut b = good.clone();
