@@ -780,7 +780,11 @@ pub fn run_many(
 ///
 /// `min_ttc_p5` is the 5th percentile (nearest rank) over episodes of each episode's smallest
 /// TTC, finite values only (`null` if none); `failure_kinds` counts the failed episodes by
-/// outcome, and their collisions by pair type ([`CollisionInfo::pair`]).
+/// outcome, and their collisions by pair type ([`CollisionInfo::pair`]). It also counts the
+/// failed CAVs ([`FailedCav`]) by `outcome/role` (`cav_by_role`) and by
+/// `outcome/place/motion[/ran_into|/was_hit]` (`cav_by_place`: place `approach`, `junction`,
+/// `exit` or `gone`; motion `standing` below 0.5 m/s, else `moving`; in a collision, whether the
+/// other party lay ahead of the CAV).
 ///
 /// `background_collisions` counts the episodes ended by a collision without a CAV in it (two
 /// background drivers, a driver and a pedestrian, …). They are failures in `failure_rate`,
@@ -980,6 +984,34 @@ mod tests {
         assert_eq!(s["cav_failure_rate"], 0.5);
         let ci: Vec<f64> = serde_json::from_value(s["cav_failure_rate_ci95"].clone()).unwrap();
         assert_eq!(ci, crate::stats::wilson95(3, 6).to_vec());
+        // The failed CAVs by outcome × role and outcome × place × motion.
+        let failed = |seed, outcome, place, speed_mps, other_ahead| {
+            let mut r = result(seed, outcome, None);
+            r.failed_cav = Some(FailedCav {
+                role: "left",
+                place,
+                speed_mps,
+                other_ahead,
+            });
+            r
+        };
+        let results = [
+            failed(1, Outcome::Collision, Some(Place::Approach), 8.0, Some(true)),
+            failed(2, Outcome::Collision, Some(Place::Approach), 7.0, Some(true)),
+            failed(3, Outcome::Collision, Some(Place::Junction), 0.2, Some(false)),
+            failed(4, Outcome::OffRoad, Some(Place::Exit), 5.0, None),
+            failed(5, Outcome::Timeout, None, 0.0, None),
+            result(6, Outcome::Success, None),
+        ];
+        let s = summary(&setup, "test", 1, 1, &results, 1.0);
+        let kinds = &s["failure_kinds"];
+        assert_eq!(kinds["cav_by_role"]["collision/left"], 3);
+        assert_eq!(kinds["cav_by_role"]["off_road/left"], 1);
+        assert_eq!(kinds["cav_by_place"]["collision/approach/moving/ran_into"], 2);
+        assert_eq!(kinds["cav_by_place"]["collision/junction/standing/was_hit"], 1);
+        assert_eq!(kinds["cav_by_place"]["off_road/exit/moving"], 1);
+        assert_eq!(kinds["cav_by_place"]["timeout/gone/standing"], 1);
+        assert_eq!(kinds["cav_by_place"].as_object().unwrap().len(), 4);
         // Every episode ended by background drivers: no CAV rate at all.
         let all = [result(1, Outcome::Collision, Some((car, car)))];
         let s = summary(&setup, "test", 1, 1, &all, 1.0);
