@@ -136,6 +136,9 @@ pub struct FailedCav {
     /// In a collision: whether the other party's centre lay ahead of the CAV (within ±45° of its
     /// heading), so that the CAV ran into it rather than being hit.
     pub other_ahead: Option<bool>,
+    /// In a collision with a vehicle: whether it came from the CAV's own approach (following or
+    /// followed in the same lane) rather than crossing or merging traffic.
+    pub same_approach: Option<bool>,
 }
 
 /// The result of one episode.
@@ -479,15 +482,23 @@ pub fn run_inspect(
         {
             Some(v) => {
                 let m = &map.movements[v.movement];
-                let place = if v.s < m.s_entry {
+                // By the front bumper: a CAV whose nose is in the junction is in it.
+                let nose = v.s + v.params.length / 2.0;
+                let place = if nose < m.s_entry {
                     Place::Approach
                 } else if v.s <= m.s_exit {
                     Place::Junction
                 } else {
                     Place::Exit
                 };
-                let other_ahead = world.collision.map(|col| {
-                    let other = if Some(col.a) == c.id { col.b } else { col.a };
+                let other_id = world
+                    .collision
+                    .map(|col| if Some(col.a) == c.id { col.b } else { col.a });
+                let same_approach = other_id.and_then(|other| {
+                    let o = world.vehicles.iter().find(|o| o.id == other)?;
+                    Some(map.movements[o.movement].entry == m.entry)
+                });
+                let other_ahead = other_id.map(|other| {
                     let at = world
                         .vehicles
                         .iter()
@@ -506,6 +517,7 @@ pub fn run_inspect(
                     place: Some(place),
                     speed_mps: v.k.speed,
                     other_ahead,
+                    same_approach,
                 }
             }
             None => FailedCav {
@@ -513,6 +525,7 @@ pub fn run_inspect(
                 place: None,
                 speed_mps: 0.0,
                 other_ahead: None,
+                same_approach: None,
             },
         }
     });
@@ -782,9 +795,10 @@ pub fn run_many(
 /// TTC, finite values only (`null` if none); `failure_kinds` counts the failed episodes by
 /// outcome, and their collisions by pair type ([`CollisionInfo::pair`]). It also counts the
 /// failed CAVs ([`FailedCav`]) by `outcome/role` (`cav_by_role`) and by
-/// `outcome/place/motion[/ran_into|/was_hit]` (`cav_by_place`: place `approach`, `junction`,
-/// `exit` or `gone`; motion `standing` below 0.5 m/s, else `moving`; in a collision, whether the
-/// other party lay ahead of the CAV).
+/// `outcome/place/motion[/ran_into|/was_hit][/same_approach|/other_approach]` (`cav_by_place`:
+/// place `approach`, `junction` (the front bumper in the junction area), `exit` or `gone`;
+/// motion `standing` below 0.5 m/s, else `moving`; in a collision, whether the other party lay
+/// ahead of the CAV, and whether a vehicle it hit came from the CAV's own approach).
 ///
 /// `background_collisions` counts the episodes ended by a collision without a CAV in it (two
 /// background drivers, a driver and a pedestrian, …). They are failures in `failure_rate`,
@@ -877,8 +891,13 @@ pub fn summary(
             Some(false) => "/was_hit",
             None => "",
         };
+        let whom = match f.same_approach {
+            Some(true) => "/same_approach",
+            Some(false) => "/other_approach",
+            None => "",
+        };
         *by_place
-            .entry(format!("{what}/{place}/{motion}{hit}"))
+            .entry(format!("{what}/{place}/{motion}{hit}{whom}"))
             .or_default() += 1;
     }
     let failure_kinds = serde_json::json!({
@@ -985,30 +1004,59 @@ mod tests {
         let ci: Vec<f64> = serde_json::from_value(s["cav_failure_rate_ci95"].clone()).unwrap();
         assert_eq!(ci, crate::stats::wilson95(3, 6).to_vec());
         // The failed CAVs by outcome × role and outcome × place × motion.
-        let failed = |seed, outcome, place, speed_mps, other_ahead| {
+        let failed = |seed, outcome, place, speed_mps, other_ahead, same_approach| {
             let mut r = result(seed, outcome, None);
             r.failed_cav = Some(FailedCav {
                 role: "left",
                 place,
                 speed_mps,
                 other_ahead,
+                same_approach,
             });
             r
         };
+        let (ahead, behind, same, other) = (Some(true), Some(false), Some(true), Some(false));
         let results = [
-            failed(1, Outcome::Collision, Some(Place::Approach), 8.0, Some(true)),
-            failed(2, Outcome::Collision, Some(Place::Approach), 7.0, Some(true)),
-            failed(3, Outcome::Collision, Some(Place::Junction), 0.2, Some(false)),
-            failed(4, Outcome::OffRoad, Some(Place::Exit), 5.0, None),
-            failed(5, Outcome::Timeout, None, 0.0, None),
+            failed(
+                1,
+                Outcome::Collision,
+                Some(Place::Approach),
+                8.0,
+                ahead,
+                same,
+            ),
+            failed(
+                2,
+                Outcome::Collision,
+                Some(Place::Approach),
+                7.0,
+                ahead,
+                same,
+            ),
+            failed(
+                3,
+                Outcome::Collision,
+                Some(Place::Junction),
+                0.2,
+                behind,
+                other,
+            ),
+            failed(4, Outcome::OffRoad, Some(Place::Exit), 5.0, None, None),
+            failed(5, Outcome::Timeout, None, 0.0, None, None),
             result(6, Outcome::Success, None),
         ];
         let s = summary(&setup, "test", 1, 1, &results, 1.0);
         let kinds = &s["failure_kinds"];
         assert_eq!(kinds["cav_by_role"]["collision/left"], 3);
         assert_eq!(kinds["cav_by_role"]["off_road/left"], 1);
-        assert_eq!(kinds["cav_by_place"]["collision/approach/moving/ran_into"], 2);
-        assert_eq!(kinds["cav_by_place"]["collision/junction/standing/was_hit"], 1);
+        assert_eq!(
+            kinds["cav_by_place"]["collision/approach/moving/ran_into/same_approach"],
+            2
+        );
+        assert_eq!(
+            kinds["cav_by_place"]["collision/junction/standing/was_hit/other_approach"],
+            1
+        );
         assert_eq!(kinds["cav_by_place"]["off_road/exit/moving"], 1);
         assert_eq!(kinds["cav_by_place"]["timeout/gone/standing"], 1);
         assert_eq!(kinds["cav_by_place"].as_object().unwrap().len(), 4);
