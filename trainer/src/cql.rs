@@ -73,6 +73,10 @@ pub struct CqlConfig {
     /// better than 0.4 in the log-replay (the recordings hold no failure for the critic to
     /// learn from).
     pub lambda_bc: f64,
+    /// Weight of the actor's Q term (1: eq. 6 as above). At 0 the actor learns by cloning alone
+    /// and the critics are not trained at all (their losses are logged as 0), so a step costs
+    /// what a [`CqlConfig::bc_pretrain`] step does.
+    pub q_weight: f64,
     /// Divide the actor's Q term by its batch mean magnitude (TD3+BC).
     pub normalize_q: bool,
     /// Weigh the cloning term's two dimensions by the inverse variance of the data's actions
@@ -125,6 +129,7 @@ impl Default for CqlConfig {
             n_policy: 2,
             policy_noise: 0.3,
             lambda_bc: 2.5,
+            q_weight: 1.0,
             normalize_q: true,
             balance_bc: true,
             bc_warmup: 500,
@@ -196,6 +201,9 @@ impl CqlConfig {
         }
         if !(self.lambda_bc.is_finite() && self.lambda_bc >= 0.0) {
             return bad("lambda_bc", "must be finite and ≥ 0");
+        }
+        if !(self.q_weight.is_finite() && self.q_weight >= 0.0) {
+            return bad("q_weight", "must be finite and ≥ 0");
         }
         if !pos(self.grad_clip) {
             return bad("grad_clip", "must be finite and > 0");
@@ -611,6 +619,16 @@ impl Cql {
     /// One gradient step of both critics and the actor on `b`; the targets then follow.
     pub fn update(&mut self, b: &Batch) -> Losses {
         flush_denormals();
+        if self.cfg.q_weight == 0.0 {
+            // Cloning alone: the critics would not be read.
+            self.steps += 1;
+            let bc = self.clone_weighted(b, self.cfg.lambda_bc as f32);
+            return Losses {
+                bc,
+                actor_loss: self.cfg.lambda_bc * bc,
+                ..Losses::default()
+            };
+        }
         let m = self.cfg.n_uniform + self.cfg.n_policy;
         let y = self.target_q(b);
         let (acts, log_q) = self.sampled_actions(b);
@@ -671,9 +689,15 @@ impl Cql {
     /// One behaviour-cloning step of the actor alone on `b` ([`CqlConfig::bc_pretrain`]);
     /// returns the cloning loss before the step.
     pub fn clone_step(&mut self, b: &Batch) -> f64 {
+        self.clone_weighted(b, 1.0)
+    }
+
+    /// A cloning step on `weight ·` the cloning loss (the weight matters through the gradient
+    /// clip only).
+    fn clone_weighted(&mut self, b: &Batch, weight: f32) -> f64 {
         flush_denormals();
         let (_, a, cache) = self.actor.forward(b.obs.clone());
-        let (bc, da) = cloning_loss(a.view(), b.act.view(), 1.0, self.bc_weights);
+        let (bc, da) = cloning_loss(a.view(), b.act.view(), weight, self.bc_weights);
         self.step_actor(&a, &cache, &da);
         bc
     }
@@ -702,6 +726,11 @@ impl Cql {
             // Cloning only: no gradient through the critics.
             parts.dq.iter_mut().for_each(|d| d.fill(0.0));
             parts.loss = f64::from(lambda_bc) * parts.bc;
+        } else if self.cfg.q_weight != 1.0 {
+            let w = self.cfg.q_weight as f32;
+            parts.dq.iter_mut().for_each(|d| d.mapv_inplace(|g| g * w));
+            parts.loss +=
+                (self.cfg.q_weight - 1.0) * (parts.loss - f64::from(lambda_bc) * parts.bc);
         }
         // Critic gradients from this pass are scratch: they are zeroed before the critics'
         // next step.

@@ -201,3 +201,35 @@ fn cloning_before_cql_brings_the_actor_closer_to_the_data() {
         "validation action MSE {none} without cloning steps, {some} after 300"
     );
 }
+
+#[test]
+fn a_zero_q_weight_clones_alone_and_leaves_the_critics_untrained() {
+    let (d, _) = data();
+    let run = |q_weight: f64, steps: usize, bc_pretrain: usize| {
+        let cfg = CqlConfig {
+            q_weight,
+            steps,
+            bc_pretrain,
+            lambda_bc: 1.0,
+            actor_average: 0.0,
+            ..small(steps, 1)
+        };
+        offline::train_role(Role::Right, d, &cfg, 4, |_, _, _| {}).0
+    };
+    let first = trainer::cql::Cql::new(
+        small(1, 1),
+        runtime::obs::OBS_DIM,
+        offline::role_seed(4, Role::Right),
+    );
+    // 20 steps at q_weight 0 are 20 cloning steps: as 19 of them before one step.
+    let zero = run(0.0, 20, 0);
+    assert_eq!(zero.actor.params.data, run(0.0, 1, 19).actor.params.data);
+    assert_ne!(zero.actor.params.data, first.actor.params.data);
+    for (c, f) in zero.critics.iter().zip(&first.critics) {
+        assert_eq!(c.params.data, f.params.data, "critics untouched");
+    }
+    // The Q term moves the actor, differently for another weight.
+    let (one, two) = (run(1.0, 20, 0), run(2.0, 20, 0));
+    assert_ne!(one.actor.params.data, zero.actor.params.data);
+    assert_ne!(one.actor.params.data, two.actor.params.data);
+}
