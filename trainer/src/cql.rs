@@ -73,9 +73,12 @@ pub struct CqlConfig {
     /// better than 0.4 in the log-replay (the recordings hold no failure for the critic to
     /// learn from).
     pub lambda_bc: f64,
-    /// Weight of the actor's Q term (1: eq. 6 as above). At 0 the actor learns by cloning alone
-    /// and the critics are not trained at all (their losses are logged as 0), so a step costs
-    /// what a [`CqlConfig::bc_pretrain`] step does.
+    /// Weight of the actor's Q term (1: eq. 6 as above). At 0, the default, the actor learns by
+    /// cloning alone and the critics are not trained at all (their losses are logged as 0), so a
+    /// step costs what a [`CqlConfig::bc_pretrain`] step does (130 against 25–47 steps per
+    /// second). Issue 23 measured 0 better than 1 and than TD3+BC's weighting on three sets of
+    /// the quick preset's recordings at 3,000 steps (README, "Training, offline stage"): the
+    /// critics of so short a run steer the actor away from the data.
     pub q_weight: f64,
     /// Divide the actor's Q term by its batch mean magnitude (TD3+BC).
     pub normalize_q: bool,
@@ -129,7 +132,7 @@ impl Default for CqlConfig {
             n_policy: 2,
             policy_noise: 0.3,
             lambda_bc: 2.5,
-            q_weight: 1.0,
+            q_weight: 0.0,
             normalize_q: true,
             balance_bc: true,
             bc_warmup: 500,
