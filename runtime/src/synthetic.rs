@@ -62,7 +62,7 @@ pub const CONFLICT_GAP_M: f32 = 2.5;
 /// road; a minor-road car gives way to a major-road one, and between equal roads a left turn
 /// gives way to the others.
 pub fn cross_yields(a: (u8, u8), b: (u8, u8)) -> bool {
-    let major = |entry: u8| entry % 2 == 0;
+    let major = |entry: u8| entry.is_multiple_of(2);
     if major(a.0) != major(b.0) {
         return !major(a.0);
     }
