@@ -32,6 +32,8 @@ fn step(c: &mut Criterion) {
         let cfg = CqlConfig {
             threads,
             bc_warmup: 0,
+            // The Q term on: the offline stage's default (cloning alone) skips the critics.
+            q_weight: 1.0,
             ..CqlConfig::default()
         };
         let mut rng = Rng::new(3);

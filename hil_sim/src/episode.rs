@@ -137,7 +137,8 @@ pub struct FailedCav {
     /// heading), so that the CAV ran into it rather than being hit.
     pub other_ahead: Option<bool>,
     /// In a collision with a vehicle: whether it came from the CAV's own approach (following or
-    /// followed in the same lane) rather than crossing or merging traffic.
+    /// followed on the same road; on a multi-lane road, any of its lanes) rather than crossing
+    /// or merging traffic. In a collision of two CAVs, the one listed first is the failed one.
     pub same_approach: Option<bool>,
 }
 
@@ -471,7 +472,22 @@ pub fn run_inspect(
                 .position(|s| s.id == Some(c.a) || s.id == Some(c.b))
         }),
         Outcome::OffRoad => world.cavs.iter().position(|c| c.off_road),
-        Outcome::Timeout => world.cavs.iter().position(|c| c.exited_at.is_none()),
+        // The CAV out of its own time; at the scenario's horizon, the first that set off and
+        // did not get through.
+        Outcome::Timeout => world
+            .cavs
+            .iter()
+            .position(|c| {
+                c.exited_at.is_none()
+                    && c.spawned_at
+                        .is_some_and(|s| world.t - s > cfg.scenario.timeout_s)
+            })
+            .or_else(|| {
+                world
+                    .cavs
+                    .iter()
+                    .position(|c| c.exited_at.is_none() && c.spawned_at.is_some())
+            }),
     };
     let failed_cav = failed_n.map(|n| {
         let c = &world.cavs[n];
@@ -498,7 +514,7 @@ pub fn run_inspect(
                     let o = world.vehicles.iter().find(|o| o.id == other)?;
                     Some(map.movements[o.movement].entry == m.entry)
                 });
-                let other_ahead = other_id.map(|other| {
+                let other_ahead = other_id.and_then(|other| {
                     let at = world
                         .vehicles
                         .iter()
@@ -506,7 +522,7 @@ pub fn run_inspect(
                         .map(|o| o.k.pos)
                         .or_else(|| world.peds.iter().find(|p| p.id == other).map(|p| p.pos))
                         .or_else(|| world.parked.iter().find(|p| p.0 == other).map(|p| p.1.c));
-                    at.is_some_and(|p| {
+                    at.map(|p| {
                         let d = crate::geom::sub(p, v.k.pos);
                         let ahead = crate::geom::dot(d, crate::geom::unit(v.k.heading));
                         ahead > crate::geom::norm(d) * std::f64::consts::FRAC_1_SQRT_2
@@ -796,7 +812,8 @@ pub fn run_many(
 /// outcome, and their collisions by pair type ([`CollisionInfo::pair`]). It also counts the
 /// failed CAVs ([`FailedCav`]) by `outcome/role` (`cav_by_role`) and by
 /// `outcome/place/motion[/ran_into|/was_hit][/same_approach|/other_approach]` (`cav_by_place`:
-/// place `approach`, `junction` (the front bumper in the junction area), `exit` or `gone`;
+/// place `approach`, `junction` (from its front bumper's entry to its centre's exit), `exit` or
+/// `gone`;
 /// motion `standing` below 0.5 m/s, else `moving`; in a collision, whether the other party lay
 /// ahead of the CAV, and whether a vehicle it hit came from the CAV's own approach).
 ///

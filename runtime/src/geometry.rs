@@ -18,8 +18,9 @@ pub const MAX_PATH_POINTS: usize = 64;
 pub const MAX_ROUTES: usize = 48;
 /// Most corners of the junction polygon.
 pub const MAX_POLYGON_POINTS: usize = 32;
-/// Most conflicts in one map. The busiest junction of the CARLA towns has 46 (Town07 169, 12
-/// routes); a map with more is refused at set-up ([`GeometryError::OverCapacity`]).
+/// Most conflicts in one map. The busiest junction of the CARLA towns has 46 (Town07 169: 46 of
+/// the 66 pairs of its 12 routes meet); a map with more is refused at set-up
+/// ([`GeometryError::OverCapacity`]).
 pub const MAX_CONFLICTS: usize = 256;
 
 /// Where the swept paths of two routes `a` and `b` overlap, and who gives way there.
@@ -99,7 +100,7 @@ pub trait JunctionGeometry {
 pub enum GeometryError {
     /// A path needs at least 2 points.
     TooFewPoints,
-    /// More points, routes or polygon corners than the fixed capacity.
+    /// More points, routes, polygon corners or conflicts than the fixed capacity.
     OverCapacity,
     /// A coordinate is NaN or infinite.
     NonFinite,
@@ -121,7 +122,9 @@ impl core::fmt::Display for GeometryError {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         f.write_str(match self {
             GeometryError::TooFewPoints => "a route path needs at least 2 points",
-            GeometryError::OverCapacity => "more points, routes or corners than the map capacity",
+            GeometryError::OverCapacity => {
+                "more points, routes, corners or conflicts than the map capacity"
+            }
             GeometryError::NonFinite => "a map coordinate is NaN or infinite",
             GeometryError::DegenerateSegment => "two consecutive path points coincide",
             GeometryError::BadJunctionSpan => {
@@ -528,7 +531,9 @@ impl RouteMap {
     /// Fills the conflict table from the geometry alone, for maps that come without one (the
     /// runtime's synthetic junction): two routes from different entries conflict where their
     /// centre lines come within `gap_m` of each other, and `yields(a, b)` says whether a car on
-    /// route `a = (entry, exit)` gives way to one on `b`. Spans are sampled every 0.25 m.
+    /// route `a = (entry, exit)` gives way to one on `b`. Spans are sampled every 0.25 m. Unlike
+    /// hil_sim's table, spans are of the centre lines' closeness only (not padded by half a car
+    /// length), and a merge's runs to the end of the shared exit lane.
     pub fn derive_conflicts(
         &mut self,
         gap_m: f32,

@@ -16,17 +16,19 @@
 //! centre line from the start of the control zone to the end of the exit lane, with the arc
 //! lengths where it enters and leaves the junction. Each conflict names two routes by
 //! `[entry, exit]`, the arc-length interval on each in which cars on them can touch, and who gives
-//! way there ([`RouteConflict`]); the observation's right-of-way features come from it. Frames
-//! whose `map_id` differs from the file's are refused by the service (they are of another
-//! junction). Unknown fields are errors. A `rsu-map/1` file (no conflicts) is refused with a
-//! message to export it again.
+//! way there ([`RouteConflict`]; observation layout v1 does not read it, the right-of-way
+//! features of issue 23's layout v2 do). Frames whose `map_id` differs from the file's are
+//! refused by the service (they are of another junction). Unknown fields are errors. A file of
+//! the format before it, `rsu-map/1`, is read with an empty conflict table.
 
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::{GeometryError, RouteConflict, RouteMap, RoutePath};
 
-/// The format tag this version reads and writes.
+/// The format tag this version writes (and reads).
 pub const FORMAT: &str = "rsu-map/2";
+/// The format before the conflict table, still read.
+pub const FORMAT_V1: &str = "rsu-map/1";
 
 /// One route of a map file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -80,7 +82,8 @@ pub struct MapFile {
     pub area: Vec<[f32; 2]>,
     /// Routes.
     pub routes: Vec<RouteEntry>,
-    /// Where routes meet, and who gives way.
+    /// Where routes meet, and who gives way (absent in `rsu-map/1`).
+    #[serde(default)]
     pub conflicts: Vec<ConflictEntry>,
 }
 
@@ -119,15 +122,10 @@ impl core::fmt::Display for MapFileError {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         match self {
             MapFileError::Json(e) => write!(f, "map file: {e}"),
-            MapFileError::Format(v) if v == "rsu-map/1" => write!(
-                f,
-                "map file: format is \"rsu-map/1\", which has no conflict table; this runtime \
-                 reads {FORMAT:?}: export the map again (hil-sim export-map)"
-            ),
             MapFileError::Format(v) => {
                 write!(
                     f,
-                    "map file: format is {v:?}, this runtime reads {FORMAT:?}"
+                    "map file: format is {v:?}, this runtime reads {FORMAT:?} and {FORMAT_V1:?}"
                 )
             }
             MapFileError::Area(e) => write!(f, "map file: junction area: {e}"),
@@ -183,18 +181,8 @@ impl MapFile {
 
     /// Reads and checks a file's text.
     pub fn parse(text: &str) -> Result<MapFile, MapFileError> {
-        // The format first, so that an old file gets its own message rather than a missing field.
-        #[derive(Deserialize)]
-        struct Tag {
-            format: String,
-        }
-        if let Ok(tag) = serde_json::from_str::<Tag>(text) {
-            if tag.format != FORMAT {
-                return Err(MapFileError::Format(tag.format));
-            }
-        }
         let file: MapFile = serde_json::from_str(text).map_err(MapFileError::Json)?;
-        if file.format != FORMAT {
+        if file.format != FORMAT && file.format != FORMAT_V1 {
             return Err(MapFileError::Format(file.format));
         }
         file.route_map()?;
@@ -304,13 +292,15 @@ mod tests {
                 ..
             }
         ));
-        // A version-1 file (no conflicts) gets told to export the map again.
+        // A version-1 file (no conflicts) is read with an empty table.
         let mut v1: serde_json::Value = serde_json::from_str(&text).unwrap();
         v1["format"] = "rsu-map/1".into();
         v1.as_object_mut().unwrap().remove("conflicts");
-        let e = MapFile::parse(&v1.to_string()).unwrap_err();
-        assert!(matches!(e, MapFileError::Format(_)), "{e}");
-        assert!(e.to_string().contains("export the map again"), "{e}");
+        let old = MapFile::parse(&v1.to_string()).unwrap();
+        assert!(old.conflicts.is_empty());
+        let map = old.route_map().unwrap();
+        assert_eq!(map.conflicts().count(), 0);
+        assert_eq!(map.routes().count(), good.routes.len());
         // Conflicts: an unknown route, a route with itself, a pair twice, a span off the path.
         let conflict_error = |edit: &dyn Fn(&mut MapFile)| {
             let mut f = good.clone();

@@ -75,10 +75,11 @@ pub struct CqlConfig {
     pub lambda_bc: f64,
     /// Weight of the actor's Q term (1: eq. 6 as above). At 0, the default, the actor learns by
     /// cloning alone and the critics are not trained at all (their losses are logged as 0), so a
-    /// step costs what a [`CqlConfig::bc_pretrain`] step does (130 against 25–47 steps per
-    /// second). Issue 23 measured 0 better than 1 and than TD3+BC's weighting on three sets of
-    /// the quick preset's recordings at 3,000 steps (README, "Training, offline stage"): the
-    /// critics of so short a run steer the actor away from the data.
+    /// step costs what a [`CqlConfig::bc_pretrain`] step does (130–250 against 25–47 steps per
+    /// second per role, issue 23's runs). Issue 23 measured 0 better than 1 on three sets of the
+    /// quick preset's recordings at 3,000 steps, and better than TD3+BC's weighting on one
+    /// (README, "Training, offline stage"): the critics of so short a run steer the actor away
+    /// from the data.
     pub q_weight: f64,
     /// Divide the actor's Q term by its batch mean magnitude (TD3+BC).
     pub normalize_q: bool,
@@ -207,6 +208,12 @@ impl CqlConfig {
         }
         if !(self.q_weight.is_finite() && self.q_weight >= 0.0) {
             return bad("q_weight", "must be finite and ≥ 0");
+        }
+        if self.q_weight == 0.0 && self.lambda_bc == 0.0 {
+            return bad(
+                "lambda_bc",
+                "must be > 0 when q_weight is 0 (the actor would not learn at all)",
+            );
         }
         if !pos(self.grad_clip) {
             return bad("grad_clip", "must be finite and > 0");

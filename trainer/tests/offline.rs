@@ -49,6 +49,8 @@ fn small(steps: usize, threads: usize) -> CqlConfig {
         log_every: 10,
         bc_warmup: steps / 2,
         bc_pretrain: 5,
+        // The critics too (the default, 0, skips them), so that their code stays tested.
+        q_weight: 1.0,
         threads,
         ..CqlConfig::default()
     }
@@ -228,6 +230,17 @@ fn a_zero_q_weight_clones_alone_and_leaves_the_critics_untrained() {
     for (c, f) in zero.critics.iter().zip(&first.critics) {
         assert_eq!(c.params.data, f.params.data, "critics untouched");
     }
+    // Nothing would learn without the cloning term.
+    let none = CqlConfig {
+        q_weight: 0.0,
+        lambda_bc: 0.0,
+        ..small(1, 1)
+    };
+    assert!(none
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("lambda_bc"));
     // The Q term moves the actor, differently for another weight.
     let (one, two) = (run(1.0, 20, 0), run(2.0, 20, 0));
     assert_ne!(one.actor.params.data, zero.actor.params.data);
