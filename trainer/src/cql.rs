@@ -626,7 +626,8 @@ impl Cql {
         (acts, log_q)
     }
 
-    /// One gradient step of both critics and the actor on `b`; the targets then follow.
+    /// One gradient step of both critics and the actor on `b`; the targets then follow. With
+    /// [`CqlConfig::q_weight`] 0, a cloning step of the actor alone.
     pub fn update(&mut self, b: &Batch) -> Losses {
         flush_denormals();
         if self.cfg.q_weight == 0.0 {
