@@ -391,23 +391,25 @@ pub fn run_inspect(
         if all_through {
             break Outcome::Success;
         }
-        let late = world.cavs.iter().any(|c| {
-            c.exited_at.is_none()
-                && c.spawned_at
-                    .is_some_and(|s| world.t - s > cfg.scenario.timeout_s)
-        });
+        let late = world
+            .cavs
+            .iter()
+            .any(|c| out_of_time(c, world.t, cfg.scenario.timeout_s));
         if late || world.t > horizon_s + 5.0 {
             break Outcome::Timeout;
         }
     };
     controller.end_episode();
+    // The CAV party of the collision, if any.
+    let cav_n = world.collision.and_then(|c| {
+        world
+            .cavs
+            .iter()
+            .position(|s| s.id == Some(c.a) || s.id == Some(c.b))
+    });
     let collision = world.collision.map(|c| {
         let ka = world.kind_of(c.a).unwrap_or(AgentKind::Car);
         let kb = world.kind_of(c.b).unwrap_or(AgentKind::Car);
-        let cav_n = world
-            .cavs
-            .iter()
-            .position(|s| s.id == Some(c.a) || s.id == Some(c.b));
         let seen_for = cav_n.and_then(|n| {
             let other = if world.cavs[n].id == Some(c.a) {
                 c.b
@@ -465,23 +467,14 @@ pub fn run_inspect(
     });
     let failed_n = match outcome {
         Outcome::Success => None,
-        Outcome::Collision => world.collision.and_then(|c| {
-            world
-                .cavs
-                .iter()
-                .position(|s| s.id == Some(c.a) || s.id == Some(c.b))
-        }),
+        Outcome::Collision => cav_n,
         Outcome::OffRoad => world.cavs.iter().position(|c| c.off_road),
         // The CAV out of its own time; at the scenario's horizon, the first that set off and
         // did not get through.
         Outcome::Timeout => world
             .cavs
             .iter()
-            .position(|c| {
-                c.exited_at.is_none()
-                    && c.spawned_at
-                        .is_some_and(|s| world.t - s > cfg.scenario.timeout_s)
-            })
+            .position(|c| out_of_time(c, world.t, cfg.scenario.timeout_s))
             .or_else(|| {
                 world
                     .cavs
@@ -585,6 +578,11 @@ pub fn run_inspect(
         collision: world.collision,
     });
     (result, rec)
+}
+
+/// A CAV that set off more than `timeout_s` ago and is not through: the episode's timeout rule.
+fn out_of_time(c: &crate::world::CavStatus, t: f64, timeout_s: f64) -> bool {
+    c.exited_at.is_none() && c.spawned_at.is_some_and(|s| t - s > timeout_s)
 }
 
 /// Whether CAV `n`'s view up the lanes it must yield to is clear: every point of those lanes
