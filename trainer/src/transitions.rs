@@ -61,9 +61,10 @@ pub struct ActionLimits {
 impl Default for ActionLimits {
     /// The deployed policy's: acceleration −6…3 m/s², steering rate ±0.6 rad/s.
     fn default() -> Self {
+        let (lo, hi) = (runtime::policy::ACTION_LOW, runtime::policy::ACTION_HIGH);
         ActionLimits {
-            low: [-6.0, -0.6],
-            high: [3.0, 0.6],
+            low: [f64::from(lo[0]), f64::from(lo[1])],
+            high: [f64::from(hi[0]), f64::from(hi[1])],
         }
     }
 }

@@ -709,6 +709,13 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+/// The deployed action limits' lower ends: acceleration (m/s²), steering rate (rad/s). The
+/// trainer writes them into every weight file it makes; the plant's RL interface offers them as
+/// its action space.
+pub const ACTION_LOW: [f32; 2] = [-6.0, -0.6];
+/// The deployed action limits' upper ends (see [`ACTION_LOW`]).
+pub const ACTION_HIGH: [f32; 2] = [3.0, 0.6];
+
 /// The architecture of generated weights.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Architecture {
@@ -732,8 +739,8 @@ impl Default for Architecture {
             hidden: vec![256, 256],
             d_model: 64,
             heads: 4,
-            action_low: [-6.0, -0.6],
-            action_high: [3.0, 0.6],
+            action_low: ACTION_LOW,
+            action_high: ACTION_HIGH,
         }
     }
 }
