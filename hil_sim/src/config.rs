@@ -238,20 +238,32 @@ impl Default for ScenarioConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read.
-    #[error("cannot read config {path}: {source}")]
+    #[error("cannot read config {path}: {error}")]
     Io {
         /// The file.
         path: String,
-        /// What failed.
-        source: std::io::Error,
+        /// What failed (in the message, not a `source`, so that it is printed once).
+        error: std::io::Error,
     },
     /// Not valid JSON, an unknown field, or a value of the wrong type.
-    #[error("config {path}: {source}")]
+    // The JSON error is in the message, not a `source`: printed with its chain, it would
+    // appear twice.
+    #[error("config {path}: {}{error}", if field.is_empty() || field == "." { String::new() } else { format!("field {field}: ") })]
     Parse {
         /// The file.
         path: String,
+        /// The field where parsing stopped, dotted (empty or `.` at the top level).
+        field: String,
         /// What failed.
-        source: serde_json::Error,
+        error: serde_json::Error,
+    },
+    /// The JSON is not an object (an array would set fields by position).
+    #[error("config {path}: a JSON object of fields is needed, not {found}")]
+    NotAnObject {
+        /// The file.
+        path: String,
+        /// What the text starts with instead.
+        found: &'static str,
     },
     /// A value is out of its range.
     #[error("config field {field} = {value}: {rule}")]
@@ -269,22 +281,47 @@ impl SimConfig {
     /// Reads a JSON configuration file (fields not given keep their defaults) and checks it.
     pub fn from_file(path: &std::path::Path) -> Result<SimConfig, ConfigError> {
         let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Io {
             path: p.clone(),
-            source,
+            error,
         })?;
         SimConfig::from_json(&text).map_err(|e| match e {
-            ConfigError::Parse { source, .. } => ConfigError::Parse { path: p, source },
+            ConfigError::Parse { error, field, .. } => ConfigError::Parse {
+                path: p,
+                field,
+                error,
+            },
+            ConfigError::NotAnObject { found, .. } => ConfigError::NotAnObject { path: p, found },
             other => other,
         })
     }
 
     /// Parses and checks a JSON configuration.
     pub fn from_json(text: &str) -> Result<SimConfig, ConfigError> {
-        let cfg: SimConfig = serde_json::from_str(text).map_err(|source| ConfigError::Parse {
+        let found = match text.trim_start().chars().next() {
+            Some('{') | None => None,
+            Some('[') => Some("an array"),
+            Some('"') => Some("a string"),
+            Some(c) if c == '-' || c.is_ascii_digit() => Some("a number"),
+            Some('t' | 'f') => Some("a boolean"),
+            Some('n') => Some("null"),
+            Some(_) => None, // not JSON at all: the parser says where
+        };
+        if let Some(found) = found {
+            return Err(ConfigError::NotAnObject {
+                path: "<json>".into(),
+                found,
+            });
+        }
+        let mut de = serde_json::Deserializer::from_str(text);
+        let parse = |field: String, error| ConfigError::Parse {
             path: "<json>".into(),
-            source,
-        })?;
+            field,
+            error,
+        };
+        let cfg: SimConfig = serde_path_to_error::deserialize(&mut de)
+            .map_err(|e| parse(e.path().to_string(), e.into_inner()))?;
+        de.end().map_err(|e| parse(String::new(), e))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -483,6 +520,39 @@ mod tests {
         let c = SimConfig::from_json(r#"{"traffic": {"non_yield_fraction": 0.2}}"#).unwrap();
         assert_eq!(c.traffic.non_yield_fraction, 0.2);
         assert_eq!(c.traffic.major_rate_vph, 200.0);
+    }
+
+    #[test]
+    fn a_wrong_type_names_the_dotted_field_and_a_non_object_is_refused() {
+        let e = SimConfig::from_json(r#"{"traffic": {"warmup_s": "soon"}}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("field traffic.warmup_s: invalid type"), "{e}");
+        let e = SimConfig::from_json(r#"{"traffic": {"bogus": 1}}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("field traffic.bogus: unknown field"), "{e}");
+        // The JSON error is said once, not once more as its source.
+        assert!(e.matches("unknown field").count() == 1, "{e}");
+        for (text, found) in [
+            ("[0.5]", "an array"),
+            ("  []", "an array"),
+            ("0.5", "a number"),
+            ("\"x\"", "a string"),
+            ("true", "a boolean"),
+            ("null", "null"),
+        ] {
+            let e = SimConfig::from_json(text).unwrap_err().to_string();
+            assert!(
+                e.contains(&format!("a JSON object of fields is needed, not {found}")),
+                "{text}: {e}"
+            );
+        }
+        let e = SimConfig::from_json(r#"{"dt": 0.1} {"#)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("trailing characters"), "{e}");
+        assert_eq!(SimConfig::from_json("{}").unwrap(), SimConfig::default());
     }
 
     #[test]
