@@ -41,8 +41,9 @@ use runtime::geometry::RouteMap;
 use runtime::obs::{self, Observation};
 use runtime::wire::BevFrame;
 
-use crate::episode::{sub_seed, Outcome, Setup};
+use crate::episode::{out_of_time, sub_seed, Outcome, Setup};
 use crate::map::MapError;
+use crate::record::AgentKind;
 use crate::reward::{self, CavStepInfo};
 use crate::scenario;
 use crate::sensors::Bev;
@@ -73,6 +74,32 @@ pub struct EnvStep {
     pub done: bool,
     /// Details.
     pub info: StepInfo,
+}
+
+/// Where one CAV slot stands ([`Env::cav_state`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CavState {
+    /// Its role (from its route).
+    pub role: weights::Role,
+    /// It has spawned and is on the map.
+    pub on_map: bool,
+    /// It has left the junction area (done, successfully).
+    pub through: bool,
+    /// The other party of the episode's collision, when this CAV is in it.
+    pub collided_with: Option<Party>,
+    /// It left the road.
+    pub off_road: bool,
+    /// It set off more than `scenario.timeout_s` ago and is not through.
+    pub out_of_time: bool,
+}
+
+/// The other party of a collision.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Party {
+    /// Its kind (a CAV, a human-driven car, truck or bicycle, a pedestrian).
+    pub kind: AgentKind,
+    /// Its CAV slot, when it is a CAV.
+    pub cav: Option<usize>,
 }
 
 /// One environment (module docs).
@@ -231,11 +258,9 @@ impl Env {
         } else if w.all_cavs_through() {
             Some(Outcome::Success)
         } else if w.t > self.horizon + 5.0
-            || w.cavs.iter().any(|c| {
-                c.exited_at.is_none()
-                    && c.spawned_at
-                        .is_some_and(|s| w.t - s > self.setup.cfg.scenario.timeout_s)
-            })
+            || w.cavs
+                .iter()
+                .any(|c| out_of_time(c, w.t, self.setup.cfg.scenario.timeout_s))
         {
             Some(Outcome::Timeout)
         } else {
@@ -244,6 +269,60 @@ impl Env {
         self.done = outcome.is_some();
         self.observe_step(outcome, &was_through);
         &self.last
+    }
+
+    /// [`Env::step`], then, while no CAV slot is active and the episode goes on (one CAV through
+    /// before the next is in the RSU's frame), further steps without actions, as
+    /// [`Env::reset`] does before the first. The rewards returned are summed over those steps.
+    /// Per-agent interfaces use it so that some agent is always present until the episode ends.
+    pub fn step_until_observed(&mut self, actions: &[[f32; 2]]) -> &EnvStep {
+        self.step(actions);
+        if self.done || self.last.active.iter().any(|&a| a) {
+            return &self.last;
+        }
+        let mut sum = self.last.rewards.clone();
+        while !self.done && !self.last.active.iter().any(|&a| a) {
+            self.step(&[]);
+            sum.iter_mut()
+                .zip(&self.last.rewards)
+                .for_each(|(s, r)| *s += r);
+        }
+        self.last.rewards = sum;
+        &self.last
+    }
+
+    /// The last step's result (what [`Env::reset`] or [`Env::step`] returned).
+    pub fn last(&self) -> &EnvStep {
+        &self.last
+    }
+
+    /// Where CAV slot `n` stands now (`None` for a slot the environment does not have).
+    pub fn cav_state(&self, n: usize) -> Option<CavState> {
+        let w = &self.world;
+        let status = w.cavs.get(n)?;
+        let role = w.map.movements[status.movement].turn.role();
+        let collided_with = status.id.and_then(|id| {
+            let c = w.collision?;
+            let other = if c.a == id {
+                c.b
+            } else if c.b == id {
+                c.a
+            } else {
+                return None;
+            };
+            Some(Party {
+                kind: w.kind_of(other).unwrap_or(AgentKind::Car),
+                cav: w.cavs.iter().position(|s| s.id == Some(other)),
+            })
+        });
+        Some(CavState {
+            role,
+            on_map: w.cav_vehicle(n).is_some(),
+            through: status.exited_at.is_some(),
+            collided_with,
+            off_road: status.off_road,
+            out_of_time: out_of_time(status, w.t, self.setup.cfg.scenario.timeout_s),
+        })
     }
 
     /// Builds every active CAV's observation from a fresh BEV frame.
@@ -313,9 +392,7 @@ impl Env {
                 timed_out: outcome == Some(Outcome::Timeout)
                     && status.exited_at.is_none()
                     && (w.t > self.horizon + 5.0
-                        || status
-                            .spawned_at
-                            .is_some_and(|s| w.t - s > cfg.scenario.timeout_s)),
+                        || out_of_time(status, w.t, cfg.scenario.timeout_s)),
             };
             self.last.rewards[n] = reward::reward(&cfg.reward, &step) as f32;
             self.last.info.cav[n] = step;
@@ -370,6 +447,30 @@ fn failed_to_yield(w: &World, id: u32, window: f64) -> bool {
                     && (f.s >= span_o[0] || (span_o[0] - f.s) / f.k.speed.max(0.1) < window)
                     && !matches!(f.driver, Driver::Cav(_))
             })
+    })
+}
+
+/// One step as a JSON object, bit-exact: `t`, `active`, `done`, `outcome` (its name, or null),
+/// and `obs` (every slot's observation, slot-major) and `rewards` as little-endian f32 hex.
+/// `hil-sim env-trace` prints these; the Python binding's parity test reads them.
+pub fn trace_line(step: &EnvStep) -> serde_json::Value {
+    fn hex(values: impl Iterator<Item = f32>) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        for v in values {
+            for b in v.to_le_bytes() {
+                let _ = write!(s, "{b:02x}");
+            }
+        }
+        s
+    }
+    serde_json::json!({
+        "t": step.info.t,
+        "active": step.active,
+        "done": step.done,
+        "outcome": step.info.outcome.map(Outcome::name),
+        "obs": hex(step.obs.iter().flat_map(|o| o.values.iter().copied())),
+        "rewards": hex(step.rewards.iter().copied()),
     })
 }
 

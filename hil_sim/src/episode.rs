@@ -581,7 +581,7 @@ pub fn run_inspect(
 }
 
 /// A CAV that set off more than `timeout_s` ago and is not through: the episode's timeout rule.
-fn out_of_time(c: &crate::world::CavStatus, t: f64, timeout_s: f64) -> bool {
+pub(crate) fn out_of_time(c: &crate::world::CavStatus, t: f64, timeout_s: f64) -> bool {
     c.exited_at.is_none() && c.spawned_at.is_some_and(|s| t - s > timeout_s)
 }
 

@@ -36,6 +36,26 @@ enum Cmd {
     ExportMap(ExportMapArgs),
     /// A short SIL demo on the shipped weights (what `cargo run --release` runs).
     Demo(DemoArgs),
+    /// Steps the RL interface (`hil_sim::env`) with recorded actions and prints every step as a
+    /// JSON line, observations and rewards as little-endian f32 hex: the reference the Python
+    /// binding's parity test compares against.
+    EnvTrace(EnvTraceArgs),
+}
+
+#[derive(Args)]
+struct EnvTraceArgs {
+    #[command(flatten)]
+    common: Common,
+    /// CAVs per episode (1–8).
+    #[arg(long, default_value_t = 1)]
+    cavs: usize,
+    /// Episode seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// JSON file: one entry per step, each a list of `[acceleration, steering rate]` per CAV
+    /// slot. Steps are taken as the Python binding takes them (`Env::step_until_observed`).
+    #[arg(long)]
+    actions: PathBuf,
 }
 
 #[derive(Args)]
@@ -641,6 +661,33 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn env_trace(a: &EnvTraceArgs) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(&a.actions)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", a.actions.display()))?;
+    let actions: Vec<Vec<[f64; 2]>> = serde_json::from_str(&text).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: not a list of steps of [acceleration, steering rate] pairs: {e}",
+            a.actions.display()
+        )
+    })?;
+    let setup = setup(&a.common)?;
+    let mut env = hil_sim::env::Env::new(&setup, a.cavs)?;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{}", hil_sim::env::trace_line(env.reset(a.seed)))?;
+    for step in &actions {
+        if env.last().done {
+            break;
+        }
+        let step: Vec<[f32; 2]> = step.iter().map(|p| [p[0] as f32, p[1] as f32]).collect();
+        writeln!(
+            out,
+            "{}",
+            hil_sim::env::trace_line(env.step_until_observed(&step))
+        )?;
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let demo = Cmd::Demo(DemoArgs {
@@ -654,6 +701,7 @@ fn main() -> ExitCode {
         Cmd::Sil(a) => sil(a),
         Cmd::ExportMap(a) => export_map(a),
         Cmd::Demo(a) => demo_run(a),
+        Cmd::EnvTrace(a) => env_trace(a),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,
