@@ -150,6 +150,11 @@ impl Stage {
 pub struct MappoConfig {
     /// Training episodes in all (the CLI's `--episodes` overrides it).
     pub episodes: usize,
+    /// If set, the run's budget in agent-steps (transitions) instead of `episodes`: updates go
+    /// on until their transitions sum to at least this, and the schedules (learning-rate decay,
+    /// σ, the curriculum's shares, PER's β) follow the share of it spent. For comparing with
+    /// trainers whose budget is counted in steps (Stable-Baselines3's `total_timesteps`).
+    pub agent_steps: Option<usize>,
     /// Environments, i.e. whole episodes per update.
     pub envs: usize,
     /// Threads for rollouts and updates (1 or 2; the result is the same).
@@ -312,6 +317,7 @@ impl Default for MappoConfig {
     fn default() -> Self {
         MappoConfig {
             episodes: 2400,
+            agent_steps: None,
             envs: 32,
             threads: 2,
             gamma: 0.995,
@@ -376,6 +382,12 @@ impl MappoConfig {
         let pos = |x: f64| x.is_finite() && x > 0.0;
         if self.episodes == 0 {
             return bad("episodes", "must be at least 1");
+        }
+        if self
+            .agent_steps
+            .is_some_and(|n| !(1..=1_000_000_000).contains(&n))
+        {
+            return bad("agent_steps", "must be 1 to 1e9 when set");
         }
         if self.envs == 0 || self.envs > 256 {
             return bad("envs", "must be 1 to 256");
@@ -503,9 +515,13 @@ impl MappoConfig {
     /// The index of the curriculum stage of the update that starts at episode `done` (0 for an
     /// empty curriculum, which [`MappoConfig::validate`] refuses).
     pub fn stage_at(&self, done: usize) -> usize {
+        self.stage_at_progress(done as f64 / self.episodes.max(1) as f64)
+    }
+
+    /// The index of the curriculum stage at `x`, the share of the run's budget spent.
+    pub fn stage_at_progress(&self, x: f64) -> usize {
         let total: f64 = self.curriculum.iter().map(|s| s.share).sum();
         let mut edge = 0.0;
-        let x = done as f64 / self.episodes.max(1) as f64;
         for (i, st) in self.curriculum.iter().enumerate() {
             edge += st.share / total;
             if x < edge - 1e-12 {

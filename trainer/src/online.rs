@@ -297,11 +297,25 @@ pub fn run_on(
         last_score = initial_score;
         best = Some((initial_score, 0, learner.actors.clone()));
     }
-    while done < m.episodes {
+    // The budget: episodes, or agent-steps when `agent_steps` is set. `progress` is the share
+    // of it spent before an update; the schedules follow it.
+    let mut steps = 0usize;
+    let progress = |done: usize, steps: usize| match m.agent_steps {
+        Some(b) => (steps as f64 / b as f64).min(1.0),
+        None => done as f64 / m.episodes as f64,
+    };
+    let spent = |done: usize, steps: usize| match m.agent_steps {
+        Some(b) => steps >= b,
+        None => done >= m.episodes,
+    };
+    while !spent(done, steps) {
         let map = update % setups.len();
-        let stage = m.stage_at(done);
+        let stage = m.stage_at_progress(progress(done, steps));
         let cavs = m.curriculum[stage].cavs;
-        let count = m.envs.min(m.episodes - done);
+        let count = match m.agent_steps {
+            Some(_) => m.envs,
+            None => m.envs.min(m.episodes - done),
+        };
         let pool = match pools.entry((map, stage)) {
             std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::btree_map::Entry::Vacant(e) => {
@@ -317,14 +331,17 @@ pub fn run_on(
         let rollouts = learner.collect(&mut pool[..count], done);
         let rollout_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        let stats = learner.update(&rollouts, done as f64 / m.episodes as f64);
-        learner.schedule_sigma((done + count) as f64 / m.episodes as f64);
+        let stats = learner.update(&rollouts, progress(done, steps));
+        let (done_after, steps_after) = (done + count, steps + stats.transitions);
+        learner.schedule_sigma(progress(done_after, steps_after));
         let update_s = t1.elapsed().as_secs_f64();
-        done += count;
+        done = done_after;
+        steps = steps_after;
         update += 1;
+        let last = spent(done, steps);
         let (reward, success_rate, [collisions, off_road, timeouts]) = outcomes(&rollouts);
         let (eval_success_rate, eval_reward) =
-            if m.eval_every > 0 && (update.is_multiple_of(m.eval_every) || done >= m.episodes) {
+            if m.eval_every > 0 && (update.is_multiple_of(m.eval_every) || last) {
                 let env = match evals.entry(cavs) {
                     std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
                     std::collections::btree_map::Entry::Vacant(e) => {
@@ -339,8 +356,7 @@ pub fn run_on(
             } else {
                 (None, None)
             };
-        let select_score = if m.select_every > 0
-            && (update.is_multiple_of(m.select_every) || done >= m.episodes)
+        let select_score = if m.select_every > 0 && (update.is_multiple_of(m.select_every) || last)
         {
             let score = select_score(&learner, &setups[0], &counts)?;
             last_score = score;

@@ -119,6 +119,54 @@ fn the_budget_counts_steps_and_sums_the_learning_rate() {
 }
 
 #[test]
+fn an_agent_step_budget_stops_at_the_first_update_that_reaches_it_and_sets_the_schedules() {
+    let mut cfg = tiny(1, 2);
+    cfg.mappo.agent_steps = Some(1500);
+    cfg.mappo.episodes = 1; // ignored when agent_steps is set
+    let mut rows: Vec<OnlineRow> = Vec::new();
+    online::run(&cfg, None, 3, |_, r| {
+        rows.push(r.clone());
+        Ok(())
+    })
+    .unwrap();
+    let n: Vec<usize> = rows.iter().map(|r| r.stats.transitions).collect();
+    let total: usize = n.iter().sum();
+    assert!(total >= 1500, "{n:?}");
+    assert!(total - n[n.len() - 1] < 1500, "one update too many: {n:?}");
+    assert!(rows.len() > 1, "{n:?}");
+    assert!(rows.iter().all(|r| r.batch_episodes == cfg.mappo.envs));
+    // The learning rate decays with the share of the step budget spent before each update.
+    let m = &cfg.mappo;
+    let mut before = 0usize;
+    for (r, &k) in rows.iter().zip(&n) {
+        let want = m.actor_lr * (1.0 - before as f64 / 1500.0);
+        if r.stats.actors_trained {
+            assert!(
+                (r.stats.actor_lr - want).abs() < 1e-12,
+                "{} vs {want}",
+                r.stats.actor_lr
+            );
+        }
+        before += k;
+    }
+    // The last update evaluates when eval_every is set, as the last of an episode budget does.
+    cfg.mappo.eval_every = 1000;
+    cfg.mappo.eval_episodes = 2;
+    let mut last = None;
+    online::run(&cfg, None, 3, |_, r| {
+        last = Some(r.clone());
+        Ok(())
+    })
+    .unwrap();
+    assert!(last.unwrap().eval_success_rate.is_some());
+    cfg.mappo.agent_steps = Some(0);
+    let e = online::run(&cfg, None, 3, |_, _| Ok(()))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("agent_steps"), "{e}");
+}
+
+#[test]
 fn exported_policies_load_in_the_runtime_and_keep_their_roles() {
     let learner = online::run(&tiny(8, 2), None, 1, |_, _| Ok(())).unwrap();
     for (file, role) in learner
