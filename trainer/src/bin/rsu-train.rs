@@ -752,9 +752,16 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
             write_policy(&dir, &learner.export())?;
         }
         write_online_log(&a.out, &rows)?;
+        let done = match cfg.mappo.agent_steps {
+            Some(b) => format!(
+                "{}/{b} agent-steps, {} episodes",
+                rows.iter().map(|r| r.stats.transitions).sum::<usize>(),
+                row.episodes
+            ),
+            None => format!("{}/{total} episodes", row.episodes),
+        };
         let line = format!(
-            "online [{}/{total} episodes] {} · {} CAV · reward {:.2} · success {:.0} %{}{} · kl {:.4} · σ {:.3} · {:.0} s",
-            row.episodes,
+            "online [{done}] {} · {} CAV · reward {:.2} · success {:.0} %{}{} · kl {:.4} · σ {:.3} · {:.0} s",
             row.map,
             row.cavs,
             row.reward,
