@@ -4,4 +4,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo test --workspace --locked
-bash hil_sim/python/test.sh
+# The parity test compares with the hil-sim that cargo test just built (building it again with
+# `-p hil_sim` alone would resolve other features and rebuild its dependencies).
+HIL_SIM_BIN="$PWD/target/debug/hil-sim" bash hil_sim/python/test.sh
