@@ -261,6 +261,12 @@ impl Envs {
         Ok(self.env(e)?.last().info.t)
     }
 
+    /// Environment `e`'s road users now: `(vehicles, pedestrians)` on the map, CAVs included.
+    fn road_users(&self, e: usize) -> PyResult<(usize, usize)> {
+        let w = self.env(e)?.world();
+        Ok((w.vehicles.len(), w.peds.len()))
+    }
+
     /// Environment `e`'s CAV slots as tuples `(role, on_map, through, collided_with,
     /// collided_cav, off_road, out_of_time)`: role `left` / `straight` / `right`; the other
     /// party's kind (`cav`, `car`, `truck`, `bicycle`, `pedestrian`) and CAV slot when this CAV
