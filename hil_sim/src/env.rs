@@ -186,7 +186,8 @@ impl Env {
     }
 
     /// Starts episode `seed` and runs it (background traffic only) until the first CAV is in
-    /// the RSU's frame; returns the first observations.
+    /// the RSU's frame, or the episode is over (background drivers collided first, or no CAV
+    /// could set off before the timeout); returns the first observations.
     pub fn reset(&mut self, seed: u64) -> &EnvStep {
         let map = &self.setup.map;
         let cfg = &self.setup.cfg;
@@ -210,8 +211,10 @@ impl Env {
         }
         self.observe(None);
         // The first report is one uplink latency on its way: the CAV coasts (no command yet)
-        // until the RSU's frame has it, as on the deployed path.
-        while !self.done && !self.last.active.iter().any(|&a| a) && self.world.t < self.horizon {
+        // until the RSU's frame has it, as on the deployed path. If no CAV has spawned by the
+        // horizon (a junction jammed by its traffic), the steps go on until the episode's
+        // timeout ends it, so that on return the episode is over or some CAV is active.
+        while !self.done && !self.last.active.iter().any(|&a| a) {
             self.step(&[]);
         }
         &self.last

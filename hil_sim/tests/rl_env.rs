@@ -223,3 +223,41 @@ fn actions_reach_the_cav_over_the_v2i_channel() {
     assert!(close(&held[1..6], &[1.0; 5]), "{held:?}");
     assert!(close(&held[7..], &[-4.0]), "{held:?}");
 }
+
+#[test]
+fn reset_returns_an_active_cav_or_an_episode_that_is_over() {
+    // A jammed junction: dense traffic of drivers who do not yield, and a long warm-up, so that
+    // background collisions and blocked spawns happen before the CAVs reach the RSU's frame.
+    let cfg = SimConfig::from_json(
+        r#"{"traffic": {"warmup_s": 200.0, "major_rate_vph": 900, "minor_rate_vph": 600,
+                        "non_yield_fraction": 1.0}}"#,
+    )
+    .unwrap();
+    let setup = Setup::new(map::load("cross4").unwrap(), cfg);
+    let mut env = Env::new(&setup, 1).unwrap();
+    let mut over = 0;
+    for seed in 1..=12 {
+        let first = env.reset(seed).clone();
+        assert!(
+            first.done || first.active.iter().any(|&a| a),
+            "seed {seed}: neither over nor a CAV in the frame"
+        );
+        if first.done {
+            over += 1;
+            assert!(first.info.outcome.is_some(), "seed {seed}");
+            // Stepping an episode that is over changes nothing.
+            assert_eq!(env.step(&[[1.0, 0.0]]), &first);
+        }
+    }
+    assert!(
+        over > 0,
+        "the jammed scene ends some episode before it starts"
+    );
+    // With the default scene, a background collision in the warm-up ends an episode as its
+    // first CAV appears (cross4, 3 CAVs, seed 2913): over, with a CAV in the frame.
+    let setup = Setup::new(map::load("cross4").unwrap(), SimConfig::default());
+    let mut env = Env::new(&setup, 3).unwrap();
+    let first = env.reset(2913);
+    assert!(first.done && first.active.iter().any(|&a| a));
+    assert_eq!(first.info.outcome, Some(Outcome::Collision));
+}
