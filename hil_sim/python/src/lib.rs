@@ -138,10 +138,11 @@ impl Envs {
 
     /// One step of every environment whose episode goes on, with `actions` (float32,
     /// `n · cavs · 2`: `[acceleration m/s², steering rate rad/s]` per slot; inactive slots'
-    /// entries are not sent). After the step, an environment with no active slot left but its
-    /// episode not over runs on without actions until one is (`Env::step_until_observed`).
-    /// Environments whose episode is over are left as they are. A non-finite action is a
-    /// `ValueError` naming its row, before anything is stepped.
+    /// entries are not sent), each clipped to `ACTION_LOW … ACTION_HIGH`. After the step, an
+    /// environment with no active slot left but its episode not over runs on without actions
+    /// until one is (`Env::step_until_observed`). Environments whose episode is over are left as
+    /// they are. A non-finite action is a `ValueError` naming its row, before anything is
+    /// stepped.
     fn step(&mut self, py: Python<'_>, actions: PyBuffer<f32>) -> PyResult<()> {
         let need = self.envs.len() * self.cavs * 2;
         let a = actions.to_vec(py)?;
@@ -163,7 +164,12 @@ impl Envs {
                 a[i / 2 * 2 + 1]
             )));
         }
-        let pairs: Vec<[f32; 2]> = a.chunks_exact(2).map(|p| [p[0], p[1]]).collect();
+        // Clipped to the deployed limits, which the policy's tanh head cannot leave either.
+        let (lo, hi) = (runtime::policy::ACTION_LOW, runtime::policy::ACTION_HIGH);
+        let pairs: Vec<[f32; 2]> = a
+            .chunks_exact(2)
+            .map(|p| [p[0].clamp(lo[0], hi[0]), p[1].clamp(lo[1], hi[1])])
+            .collect();
         let (envs, k) = (&mut self.envs, self.cavs);
         py.detach(|| {
             for (env, act) in envs.iter_mut().zip(pairs.chunks_exact(k)) {

@@ -26,6 +26,8 @@ def gentle_actions(env, rng):
 
 def test_pettingzoo_parallel_api_test_passes_without_warnings():
     env = hil_sim.parallel_env(cavs=3, seed=11)
+    for i, a in enumerate(env.possible_agents):
+        env.action_space(a).seed(100 + i)  # the test samples actions from them
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         parallel_api_test(env, num_cycles=1000)
@@ -250,3 +252,43 @@ def test_the_gil_is_released_while_the_simulator_steps():
     long_enough = [b - a for a, b in windows if b - a > 4 * margin]
     assert long_enough, f"the native steps took {[round(b - a, 4) for a, b in windows]} s: too short to tell"
     assert inside >= 3, (inside, [round(b - a, 4) for a, b in windows])
+
+
+JAMMED = {"traffic": {"warmup_s": 200.0, "major_rate_vph": 900, "minor_rate_vph": 600, "non_yield_fraction": 1.0}}
+
+
+def test_an_episode_over_at_reset_ends_at_the_first_step():
+    # cross4, 3 CAVs, seed 2913: background drivers collide in the warm-up just as cav_0 reaches
+    # the RSU's frame. reset() gives cav_0 its observation; the first step ends the episode.
+    env = hil_sim.parallel_env(cavs=3)
+    obs, infos = env.reset(seed=2913)
+    assert env.agents == ["cav_0"] and np.any(obs["cav_0"] != 0)
+    obs, rew, term, trunc, infos = env.step({"cav_0": np.zeros(2, dtype=np.float32)})
+    assert term == {"cav_0": True} and trunc == {"cav_0": False}
+    assert infos["cav_0"]["outcome"] == "ended_by_collision" and env.agents == []
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({"cav_0": np.zeros(2, dtype=np.float32)})
+    # A jammed junction where the episode is over before the CAV is in the frame: the parallel
+    # env has no agents; the Gymnasium env gives a zero observation and ends at the first step.
+    par = hil_sim.parallel_env(cavs=1, config=JAMMED)
+    par.reset(seed=1)
+    assert par.agents == []
+    g = hil_sim.gym_env(config=JAMMED)
+    o, info = g.reset(seed=1)
+    assert not np.any(o) and info["active"] is False
+    o, r, term, trunc, info = g.step(np.zeros(2, dtype=np.float32))
+    assert (term or trunc) and r == 0.0 and info["outcome"].startswith("ended_by_")
+    assert info["outcome"] != "ended_by_None"
+    with pytest.raises(RuntimeError, match="reset"):
+        g.step(np.zeros(2, dtype=np.float32))
+
+
+def test_vector_env_runs_through_episodes_over_at_reset():
+    v = hil_sim.vector_env(3, cavs=1, seed=1, config=JAMMED)
+    v.reset()
+    ends = 0
+    for _ in range(30):
+        obs, rew, term, trunc, info = v.step(np.zeros((3, 1, 2), dtype=np.float32))
+        ends += sum(o is not None for o in info["outcome"])
+        assert np.all(np.isfinite(obs))
+    assert ends > 0

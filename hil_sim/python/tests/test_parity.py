@@ -70,8 +70,10 @@ def test_python_steps_equal_rust_env_bit_for_bit(hil_sim_bin, tmp_path, cavs, se
     assert len(trace) == len(steps), "one Rust line per Python step (and the reset)"
     for k, (line, step) in enumerate(zip(trace, steps)):
         obs = step[0]
-        # Python's agents are the slots Rust holds active, plus those that just finished.
-        assert {f"cav_{n}" for n, a in enumerate(line["active"]) if a} <= set(obs), k
+        # Python's agents are the slots Rust holds active, plus those that just finished (a CAV
+        # that arrives on the step the episode ends is not made an agent).
+        if not line["done"]:
+            assert {f"cav_{n}" for n, a in enumerate(line["active"]) if a} <= set(obs), k
         for agent, o in obs.items():
             n = int(agent[4:])
             assert o.dtype == np.float32

@@ -81,12 +81,11 @@ def token_spaces():
 
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
-_LOW = np.array(_native.ACTION_LOW, dtype=np.float32)
-_HIGH = np.array(_native.ACTION_HIGH, dtype=np.float32)
 
 
 def checked_action(action, who):
-    """``action`` as float32 ``(2,)``, clipped to the box; ``ValueError`` naming ``who``."""
+    """``action`` as float32 ``(2,)`` (the native step clips it to the box); ``ValueError``
+    naming ``who``."""
     try:
         a = np.asarray(action, dtype=np.float32)
     except (TypeError, ValueError) as e:
@@ -97,7 +96,7 @@ def checked_action(action, who):
         )
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{who}: the action is not finite: {a.tolist()}")
-    return np.clip(a, _LOW, _HIGH)
+    return a
 
 
 class _Batch:
@@ -227,7 +226,7 @@ class HilSimParallelEnv(ParallelEnv):
         return info
 
     def step(self, actions):
-        if self._over:
+        if not self.agents:
             raise RuntimeError("step() after the episode ended: call reset() first")
         if not isinstance(actions, Mapping):
             raise ValueError(f"actions: a dict of agent → action is needed, not {type(actions).__name__}")
@@ -247,20 +246,25 @@ class HilSimParallelEnv(ParallelEnv):
         if len(actions) != len(live):
             missing = [x for x in live if x not in actions]
             raise ValueError(f"actions missing for {missing}: every agent in env.agents needs one")
-        if not np.isfinite(a).all():
+        # The native step refuses a non-finite action before stepping anything, and clips the
+        # others to the box.
+        try:
+            b.native.step(a.reshape(-1))
+        except ValueError:
             bad = self.possible_agents[int(np.argwhere(~np.isfinite(a))[0][0])]
-            raise ValueError(f"{bad}: the action is not finite: {a[self._index[bad]].tolist()}")
-        np.clip(a, _LOW, _HIGH, out=a)
-        b.native.step(a.reshape(-1))
+            raise ValueError(f"{bad}: the action is not finite: {a[self._index[bad]].tolist()}") from None
         b.read()
         ended = bool(b.done[0])
         outcome = b.native.outcome(0)
         states = b.native.cav_states(0)
         t = b.native.time(0)
         tokens = b.tokens() if self._tokens else None
-        # This step's agents: the live ones and any the frame holds for the first time.
+        # This step's agents: the live ones and any the frame holds for the first time (unless
+        # the episode ended with this step: a CAV that arrives as it ends never was an agent).
         active = b.active.tolist()
-        new = [x for n, x in enumerate(self.possible_agents) if active[n] and x not in live and x not in self._gone]
+        new = [] if ended else [
+            x for n, x in enumerate(self.possible_agents) if active[n] and x not in live and x not in self._gone
+        ]
         step_agents = live + new
         all_obs, all_rewards = b.obs.copy(), b.rewards.tolist()
         timeout = ended and outcome == "timeout"
@@ -313,7 +317,7 @@ class HilSimGymEnv(gymnasium.Env):
         self.observation_space = observation_space()
         self.action_space = action_space()
         self._agent = "cav_0"
-        self._last_obs = np.zeros(_native.OBS_DIM, dtype=np.float32)
+        self._no_start = False
 
     @property
     def episode_seed(self):
@@ -322,17 +326,26 @@ class HilSimGymEnv(gymnasium.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         obs, infos = self._env.reset(seed=seed, options=options)
-        if self._agent not in obs:
-            # The episode ended before the CAV reached the RSU's frame (a background collision
-            # in the first seconds): none of the maps' schedules does this, so it is a bug.
-            raise RuntimeError(f"episode {self._env.episode_seed}: the CAV never reached the RSU's frame")
-        self._last_obs = obs[self._agent]
+        self._no_start = self._agent not in obs
+        if self._no_start:
+            # Background drivers collided before the CAV reached the RSU's frame: the episode is
+            # over before it began. A zero observation; the first step ends it.
+            b = self._env._batch
+            info = {"role": b.native.cav_states(0)[0][0], "active": False, "t": b.native.time(0)}
+            return np.zeros(_native.OBS_DIM, dtype=np.float32), info
         return obs[self._agent], infos[self._agent]
 
     def step(self, action):
+        if self._no_start:
+            checked_action(action, self._agent)
+            self._no_start = False
+            b = self._env._batch
+            outcome = b.native.outcome(0)
+            info = {"role": b.native.cav_states(0)[0][0], "active": False, "t": b.native.time(0),
+                    "outcome": f"ended_by_{outcome}"}
+            return np.zeros(_native.OBS_DIM, dtype=np.float32), 0.0, outcome != "timeout", outcome == "timeout", info
         obs, rew, term, trunc, infos = self._env.step({self._agent: action})
         a = self._agent
-        self._last_obs = obs[a]
         return obs[a], rew[a], bool(term[a]), bool(trunc[a]), infos[a]
 
 
@@ -383,11 +396,9 @@ class HilSimVectorEnv:
         a = np.asarray(actions, dtype=np.float32)
         if a.shape != (self.n, self.cavs, 2):
             raise ValueError(f"actions: shape {a.shape}, needs ({self.n}, {self.cavs}, 2)")
-        if not np.all(np.isfinite(a)):
-            e, n = np.argwhere(~np.isfinite(a).all(axis=2))[0]
-            raise ValueError(f"actions: environment {e}, CAV slot {n} is not finite: {a[e, n].tolist()}")
-        a = np.clip(a, _LOW, _HIGH)
         b = self._batch
+        # Non-finite actions are refused (naming environment and slot) and the others clipped to
+        # the box by the native step.
         b.native.step(np.ascontiguousarray(a).reshape(-1))
         b.read()
         k = self.cavs
