@@ -261,3 +261,35 @@ fn reset_returns_an_active_cav_or_an_episode_that_is_over() {
     assert!(first.done && first.active.iter().any(|&a| a));
     assert_eq!(first.info.outcome, Some(Outcome::Collision));
 }
+
+#[test]
+fn an_env_episode_plays_the_runners_scenario_of_the_same_seed() {
+    // Episode `seed` of the RL interface and of `hil-sim episodes --seed seed` share their
+    // schedule (traffic, pedestrians, parked cars, each CAV's route and spawn time): the CAVs'
+    // routes agree, and so does the first one's spawn time, before any CAV can have changed the
+    // traffic. (The BEV's noise draws differ: the runner draws a frame every step, the
+    // environment from the first CAV's appearance on.)
+    let setup = Setup::new(map::load("cross4").unwrap(), SimConfig::default());
+    let mut env = Env::new(&setup, 3).unwrap();
+    for seed in 1..=10 {
+        env.reset(seed);
+        let mut rule = hil_sim::controllers::by_name("rule").unwrap();
+        let mut runner = None;
+        hil_sim::episode::run_inspect(&setup, rule.as_mut(), 3, seed, false, |w| {
+            runner = Some(w.cavs.clone());
+        });
+        let runner = runner.unwrap();
+        let mine = &env.world().cavs;
+        assert_eq!(
+            mine.iter().map(|c| c.movement).collect::<Vec<_>>(),
+            runner.iter().map(|c| c.movement).collect::<Vec<_>>(),
+            "seed {seed}"
+        );
+        let first = |cs: &[hil_sim::world::CavStatus]| {
+            cs.iter()
+                .filter_map(|c| c.spawned_at)
+                .fold(f64::INFINITY, f64::min)
+        };
+        assert_eq!(first(mine), first(&runner), "seed {seed}");
+    }
+}

@@ -7,7 +7,7 @@
 Observations are the RSU's own (``runtime::obs`` in the Rust workspace, built from the BEV frame
 the deployed RSU would receive); actions are ``[acceleration m/s², steering rate rad/s]`` within
 ``ACTION_LOW`` … ``ACTION_HIGH``; rewards are the simulator's reward. ``reset(seed=s)`` plays the
-episode ``hil-sim episodes --seed s`` plays (its traffic, pedestrians and CAV routes).
+scenario of ``hil-sim episodes --seed s`` (its traffic, pedestrians and CAV routes).
 """
 
 from ._hil_sim import (

@@ -14,7 +14,9 @@ Episode rules, shared by all three:
   box are clipped to it (the deployed policy's tanh head cannot leave it); a non-finite action,
   a wrong shape or an unknown agent is a ``ValueError``.
 - Seeds: ``reset(seed=s)`` plays episode ``s``; ``reset()`` plays the next one (``s + 1``, …;
-  the constructor's ``seed`` before any). Episode ``s`` is ``hil-sim episodes --seed s``'s.
+  the constructor's ``seed`` before any). Episode ``s`` has the scenario of ``hil-sim episodes
+  --seed s`` (its traffic, pedestrians, parked cars, CAV routes and spawn times; the BEV's noise
+  draws differ, since the runner draws a frame from the first step on).
 """
 
 from __future__ import annotations
