@@ -115,6 +115,7 @@ pub struct Env {
     done: bool,
     last: EnvStep,
     link: Link,
+    time_limit_penalty: bool,
 }
 
 /// Why an environment cannot be made.
@@ -162,7 +163,17 @@ impl Env {
                 info: StepInfo::default(),
             },
             link: Link::new(&setup.cfg, cavs, 0),
+            time_limit_penalty: true,
         })
+    }
+
+    /// Whether a CAV that runs out of time is charged the reward's penalty for it (the default,
+    /// true: a timeout is a failure like a collision). Interfaces that report the time limit as
+    /// a *truncation* switch it off: the penalty is then not the state's doing, and a learner
+    /// that bootstraps at the truncation would learn a value the observation cannot predict.
+    /// `info.cav[n].timed_out` is set either way.
+    pub fn set_time_limit_penalty(&mut self, on: bool) {
+        self.time_limit_penalty = on;
     }
 
     /// CAV slots.
@@ -274,12 +285,20 @@ impl Env {
         &self.last
     }
 
-    /// [`Env::step`], then, while no CAV slot is active and the episode goes on (one CAV through
+    /// [`Env::step`] with each action clipped to the deployed limits
+    /// (`runtime::policy::ACTION_LOW … ACTION_HIGH`; a non-finite one still brakes, as in
+    /// `step`), then, while no CAV slot is active and the episode goes on (one CAV through
     /// before the next is in the RSU's frame), further steps without actions, as
     /// [`Env::reset`] does before the first. The rewards returned are summed over those steps.
-    /// Per-agent interfaces use it so that some agent is always present until the episode ends.
+    /// Per-agent interfaces (the Python module, `hil-sim env-trace`) use it so that some agent
+    /// is always present until the episode ends.
     pub fn step_until_observed(&mut self, actions: &[[f32; 2]]) -> &EnvStep {
-        self.step(actions);
+        let (lo, hi) = (runtime::policy::ACTION_LOW, runtime::policy::ACTION_HIGH);
+        let clipped: Vec<[f32; 2]> = actions
+            .iter()
+            .map(|a| [a[0].clamp(lo[0], hi[0]), a[1].clamp(lo[1], hi[1])])
+            .collect();
+        self.step(&clipped);
         if self.done || self.last.active.iter().any(|&a| a) {
             return &self.last;
         }
@@ -397,7 +416,11 @@ impl Env {
                     && (w.t > self.horizon + 5.0
                         || out_of_time(status, w.t, cfg.scenario.timeout_s)),
             };
-            self.last.rewards[n] = reward::reward(&cfg.reward, &step) as f32;
+            let charged = CavStepInfo {
+                timed_out: step.timed_out && self.time_limit_penalty,
+                ..step
+            };
+            self.last.rewards[n] = reward::reward(&cfg.reward, &charged) as f32;
             self.last.info.cav[n] = step;
         }
     }

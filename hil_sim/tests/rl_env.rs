@@ -293,3 +293,46 @@ fn an_env_episode_plays_the_runners_scenario_of_the_same_seed() {
         assert_eq!(first(mine), first(&runner), "seed {seed}");
     }
 }
+
+#[test]
+fn without_the_time_limit_penalty_a_timeout_pays_exactly_the_penalty_less() {
+    let cfg = SimConfig::from_json(r#"{"scenario": {"timeout_s": 15.0}}"#).unwrap();
+    let penalty = cfg.reward.penalty;
+    let setup = Setup::new(map::load("cross4").unwrap(), cfg);
+    let last = |charged: bool| {
+        let mut env = Env::new(&setup, 1).unwrap();
+        env.set_time_limit_penalty(charged);
+        env.reset(4);
+        loop {
+            let s = env.step_until_observed(&[[-6.0, 0.0]]).clone();
+            if s.done {
+                return s;
+            }
+        }
+    };
+    let (with, without) = (last(true), last(false));
+    assert_eq!(with.info.outcome, Some(Outcome::Timeout));
+    assert!(with.info.cav[0].timed_out && without.info.cav[0].timed_out);
+    assert_eq!(with.obs, without.obs, "only the reward differs");
+    let diff = f64::from(without.rewards[0] - with.rewards[0]);
+    assert!(
+        penalty > 0.0 && (diff - penalty).abs() < 1e-4 * penalty.max(1.0),
+        "{diff} vs {penalty}"
+    );
+}
+
+#[test]
+fn step_until_observed_clips_actions_to_the_deployed_limits() {
+    let setup = Setup::new(map::load("cross4").unwrap(), SimConfig::default());
+    let run = |a: [f32; 2]| {
+        let mut env = Env::new(&setup, 1).unwrap();
+        env.reset(3);
+        (0..6)
+            .map(|_| env.step_until_observed(&[a]).obs[0])
+            .collect::<Vec<_>>()
+    };
+    // −7.5 m/s² is within the plant's braking (−8) but outside the box (−6): clipped, it acts
+    // as −6; −5.9 acts otherwise, so the comparison can tell.
+    assert_eq!(run([-7.5, -0.9]), run([-6.0, -0.6]));
+    assert_ne!(run([-5.9, -0.6]), run([-6.0, -0.6]));
+}

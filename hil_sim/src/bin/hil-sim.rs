@@ -53,9 +53,14 @@ struct EnvTraceArgs {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// JSON file: one entry per step, each a list of `[acceleration, steering rate]` per CAV
-    /// slot. Steps are taken as the Python binding takes them (`Env::step_until_observed`).
+    /// slot. Steps are taken as the Python binding takes them (`Env::step_until_observed`:
+    /// actions clipped to the deployed limits).
     #[arg(long)]
     actions: PathBuf,
+    /// Charge no penalty for running out of time, as the Python binding, where the time limit
+    /// is a truncation (`Env::set_time_limit_penalty`).
+    #[arg(long)]
+    no_time_limit_penalty: bool,
 }
 
 #[derive(Args)]
@@ -672,6 +677,7 @@ fn env_trace(a: &EnvTraceArgs) -> anyhow::Result<()> {
     })?;
     let setup = setup(&a.common)?;
     let mut env = hil_sim::env::Env::new(&setup, a.cavs)?;
+    env.set_time_limit_penalty(!a.no_time_limit_penalty);
     let mut out = std::io::stdout().lock();
     writeln!(out, "{}", hil_sim::env::trace_line(env.reset(a.seed)))?;
     for step in &actions {
