@@ -298,19 +298,11 @@ impl SimConfig {
 
     /// Parses and checks a JSON configuration.
     pub fn from_json(text: &str) -> Result<SimConfig, ConfigError> {
-        let found = match text.trim_start().chars().next() {
-            Some('{') | None => None,
-            Some('[') => Some("an array"),
-            Some('"') => Some("a string"),
-            Some(c) if c == '-' || c.is_ascii_digit() => Some("a number"),
-            Some('t' | 'f') => Some("a boolean"),
-            Some('n') => Some("null"),
-            Some(_) => None, // not JSON at all: the parser says where
-        };
-        if let Some(found) = found {
+        // An array would set the fields by position; other non-objects serde refuses itself.
+        if text.trim_start().starts_with('[') {
             return Err(ConfigError::NotAnObject {
                 path: "<json>".into(),
-                found,
+                found: "an array",
             });
         }
         let mut de = serde_json::Deserializer::from_str(text);
@@ -319,8 +311,16 @@ impl SimConfig {
             field,
             error,
         };
-        let cfg: SimConfig = serde_path_to_error::deserialize(&mut de)
-            .map_err(|e| parse(e.path().to_string(), e.into_inner()))?;
+        let cfg: SimConfig = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+            // The dotted path, without the segments the parser could not name (`?`).
+            let field = e.path().to_string();
+            let field = field
+                .split('.')
+                .filter(|p| *p != "?" && !p.is_empty())
+                .collect::<Vec<_>>()
+                .join(".");
+            parse(field, e.into_inner())
+        })?;
         de.end().map_err(|e| parse(String::new(), e))?;
         cfg.validate()?;
         Ok(cfg)
@@ -534,20 +534,29 @@ mod tests {
         assert!(e.contains("field traffic.bogus: unknown field"), "{e}");
         // The JSON error is said once, not once more as its source.
         assert!(e.matches("unknown field").count() == 1, "{e}");
-        for (text, found) in [
-            ("[0.5]", "an array"),
-            ("  []", "an array"),
-            ("0.5", "a number"),
-            ("\"x\"", "a string"),
-            ("true", "a boolean"),
-            ("null", "null"),
-        ] {
+        for text in ["[0.5]", "  []", "\n[1, 2]"] {
             let e = SimConfig::from_json(text).unwrap_err().to_string();
             assert!(
-                e.contains(&format!("a JSON object of fields is needed, not {found}")),
+                e.contains("a JSON object of fields is needed, not an array"),
                 "{text}: {e}"
             );
         }
+        // Other non-objects, and text that is not JSON, get the parser's own words.
+        for (text, words) in [
+            ("0.5", "expected struct SimConfig"),
+            ("\"x\"", "expected struct SimConfig"),
+            ("nope", "expected ident"),
+            ("timeout: 3", "expected ident"),
+            ("- x", "invalid number"),
+        ] {
+            let e = SimConfig::from_json(text).unwrap_err().to_string();
+            assert!(e.contains(words) && !e.contains("field"), "{text}: {e}");
+        }
+        // A parse error inside a key names the field as far as it is known, without `?`.
+        let e = SimConfig::from_json(r#"{"traffic": {"warmup_s": 1,}}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(!e.contains('?'), "{e}");
         let e = SimConfig::from_json(r#"{"dt": 0.1} {"#)
             .unwrap_err()
             .to_string();
