@@ -251,8 +251,8 @@ fn select_score(learner: &Learner, setup: &Setup, counts: &[usize]) -> anyhow::R
     Ok(total / counts.len() as f64)
 }
 
-/// Runs the online stage: `cfg.mappo.episodes` training episodes from the actors `init`
-/// (`None`: fresh ones), seeded by `seed`. `on_update` sees the learner and the log row after
+/// Runs the online stage: `cfg.mappo.episodes` training episodes, or `cfg.mappo.agent_steps`
+/// agent-steps when that is set, from the actors `init` (`None`: fresh ones), seeded by `seed`. `on_update` sees the learner and the log row after
 /// every update (the CLI writes its files there) and may stop the run with an error.
 pub fn run(
     cfg: &OnlineConfig,
@@ -332,6 +332,15 @@ pub fn run_on(
         let rollout_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
         let stats = learner.update(&rollouts, progress(done, steps));
+        if m.agent_steps.is_some() && stats.transitions == 0 {
+            // Every episode of the update ended before a CAV was in the frame: a step budget
+            // would never be spent.
+            anyhow::bail!(
+                "update {}: its {count} episodes gave no agent-steps (each ended before a CAV \
+                 reached the RSU's frame), so the agent_steps budget cannot be spent",
+                update + 1
+            );
+        }
         let (done_after, steps_after) = (done + count, steps + stats.transitions);
         learner.schedule_sigma(progress(done_after, steps_after));
         let update_s = t1.elapsed().as_secs_f64();

@@ -137,6 +137,7 @@ fn an_agent_step_budget_stops_at_the_first_update_that_reaches_it_and_sets_the_s
     assert!(rows.iter().all(|r| r.batch_episodes == cfg.mappo.envs));
     // The learning rate decays with the share of the step budget spent before each update.
     let m = &cfg.mappo;
+    assert!(rows.iter().any(|r| r.stats.actors_trained), "{n:?}");
     let mut before = 0usize;
     for (r, &k) in rows.iter().zip(&n) {
         let want = m.actor_lr * (1.0 - before as f64 / 1500.0);

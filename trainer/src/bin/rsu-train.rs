@@ -516,6 +516,11 @@ fn read_online_config(a: &OnlineArgs) -> anyhow::Result<OnlineConfig> {
         if n == 0 {
             anyhow::bail!("--episodes must be at least 1");
         }
+        if let Some(b) = cfg.mappo.agent_steps {
+            anyhow::bail!(
+                "--episodes {n} and the config's mappo.agent_steps {b} are two budgets: give one"
+            );
+        }
         cfg.mappo.episodes = n;
     }
     cfg.mappo.attention &= !a.no_attention;
@@ -741,6 +746,7 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
     let total = cfg.mappo.episodes;
     let every = cfg.mappo.checkpoint_every;
     let mut rows: Vec<OnlineRow> = Vec::new();
+    let mut steps_done = 0usize;
     let learner = trainer::online::run_on(&cfg, &setups, init.as_ref(), a.seed, |learner, row| {
         rows.push(row.clone());
         let prev = row.episodes - row.batch_episodes;
@@ -752,12 +758,9 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
             write_policy(&dir, &learner.export())?;
         }
         write_online_log(&a.out, &rows)?;
+        steps_done += row.stats.transitions;
         let done = match cfg.mappo.agent_steps {
-            Some(b) => format!(
-                "{}/{b} agent-steps, {} episodes",
-                rows.iter().map(|r| r.stats.transitions).sum::<usize>(),
-                row.episodes
-            ),
+            Some(b) => format!("{steps_done}/{b} agent-steps, {} episodes", row.episodes),
             None => format!("{}/{total} episodes", row.episodes),
         };
         let line = format!(
