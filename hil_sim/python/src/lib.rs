@@ -14,7 +14,7 @@ use hil_sim::config::SimConfig;
 use hil_sim::env::{Env, EnvStep};
 use hil_sim::episode::Setup;
 use hil_sim::record::AgentKind;
-use runtime::obs::{self, Observation};
+use runtime::obs;
 
 /// The most environments one batch holds: each is a whole plant (a few hundred KB).
 const MAX_ENVS: usize = 4096;
@@ -100,7 +100,9 @@ impl Envs {
         let dt = cfg.dt;
         let m = hil_sim::map::load(map).map_err(|e| value_error(format!("map {map:?}: {e}")))?;
         let setup = Setup::new(m, cfg);
-        let first = Env::new(&setup, cavs).map_err(value_error)?;
+        let mut first = Env::new(&setup, cavs).map_err(value_error)?;
+        // The time limit is a truncation here, so it carries no penalty (`Env` docs).
+        first.set_time_limit_penalty(false);
         Ok(Envs {
             envs: vec![first; n],
             cavs,
@@ -164,12 +166,8 @@ impl Envs {
                 a[i / 2 * 2 + 1]
             )));
         }
-        // Clipped to the deployed limits, which the policy's tanh head cannot leave either.
-        let (lo, hi) = (runtime::policy::ACTION_LOW, runtime::policy::ACTION_HIGH);
-        let pairs: Vec<[f32; 2]> = a
-            .chunks_exact(2)
-            .map(|p| [p[0].clamp(lo[0], hi[0]), p[1].clamp(lo[1], hi[1])])
-            .collect();
+        // `step_until_observed` clips them to the deployed limits.
+        let pairs: Vec<[f32; 2]> = a.chunks_exact(2).map(|p| [p[0], p[1]]).collect();
         let (envs, k) = (&mut self.envs, self.cavs);
         py.detach(|| {
             for (env, act) in envs.iter_mut().zip(pairs.chunks_exact(k)) {
@@ -240,13 +238,12 @@ impl Envs {
         let mut p = Vec::with_capacity(slots * obs::P_PED * obs::PED_DIM);
         let mut m = Vec::with_capacity(slots * obs::N_TOKENS);
         for step in self.steps() {
-            for o in step.obs.iter().take(self.cavs) {
+            for (o, &live) in step.obs.iter().zip(&step.active).take(self.cavs) {
                 let t = o.tokens();
                 e.extend_from_slice(&t.ego);
                 t.veh.iter().for_each(|x| v.extend_from_slice(x));
                 t.ped.iter().for_each(|x| p.extend_from_slice(x));
                 // An inactive slot (a zero observation) has no tokens, not even the ego token.
-                let live = *o != Observation::ZERO;
                 m.extend(t.mask.iter().map(|&x| u8::from(x && live)));
             }
         }

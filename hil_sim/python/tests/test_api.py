@@ -120,7 +120,8 @@ def test_agents_end_with_an_outcome_and_a_time_limit_is_a_truncation():
                     out = infos[a]["outcome"]
                     outcomes.add(out)
                     assert infos[a]["role"] in ("left", "straight", "right")
-                    assert trunc[a] == (out in ("timeout", "ended_by_timeout")), (out, term[a], trunc[a])
+                    # Its own end terminates it; any other end truncates it.
+                    assert term[a] == (out in ("success", "collision", "off_road")), (out, term[a], trunc[a])
                     if out == "collision":
                         assert infos[a]["collided_with"] in ("cav", "car", "truck", "bicycle", "pedestrian")
     assert {"collision", "off_road"} & outcomes, outcomes
@@ -131,11 +132,16 @@ def test_a_standing_cav_times_out_as_a_truncation():
     # scenario's timeout, which is a truncation, not a termination.
     env = hil_sim.gym_env(seed=4, config={"scenario": {"timeout_s": 20.0}})
     env.reset()
+    r = 0.0
     for _ in range(10_000):
+        prev = r
         obs, r, term, trunc, info = env.step(np.array([-6.0, 0.0], dtype=np.float32))
         if term or trunc:
             break
     assert trunc and not term and info["outcome"] == "timeout"
+    # The time limit is a truncation, so the last step carries no timeout penalty: it pays what
+    # the standing steps before it paid (the time penalty and the rest, no −penalty term).
+    assert r > prev - 1.0, (r, prev)
 
 
 def test_a_cav_through_the_junction_terminates_with_success():
@@ -264,7 +270,8 @@ def test_an_episode_over_at_reset_ends_at_the_first_step():
     obs, infos = env.reset(seed=2913)
     assert env.agents == ["cav_0"] and np.any(obs["cav_0"] != 0)
     obs, rew, term, trunc, infos = env.step({"cav_0": np.zeros(2, dtype=np.float32)})
-    assert term == {"cav_0": True} and trunc == {"cav_0": False}
+    # Not cav_0's doing: a truncation.
+    assert term == {"cav_0": False} and trunc == {"cav_0": True}
     assert infos["cav_0"]["outcome"] == "ended_by_collision" and env.agents == []
     with pytest.raises(RuntimeError, match="reset"):
         env.step({"cav_0": np.zeros(2, dtype=np.float32)})

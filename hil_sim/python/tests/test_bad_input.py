@@ -25,6 +25,7 @@ def live_env(cavs=2, seed=3):
         ({"cavs": 0}, ["cavs", "1 to 8"]),
         ({"cavs": 9}, ["cavs", "1 to 8"]),
         ({"cavs": 2.5}, ["cavs"]),
+        ({"cavs": True}, ["cavs"]),
         ({"seed": -1}, ["seed"]),
         ({"seed": 2**64}, ["seed"]),
         ({"config": {"traffic": {"major_rate_vph": -5}}}, ["major_rate_vph"]),
@@ -49,6 +50,13 @@ def test_a_config_file_is_read(tmp_path):
     p.write_text(json.dumps({"scenario": {"timeout_s": 30.0}}))
     hil_sim.parallel_env(config=str(p)).reset()
     hil_sim.parallel_env(config=p).reset()
+    # A byte-order mark (as some editors write) is read past; numpy scalars in a dict are numbers.
+    p.write_bytes(b"\xef\xbb\xbf" + json.dumps({"scenario": {"timeout_s": 30.0}}).encode())
+    hil_sim.parallel_env(config=p).reset()
+    hil_sim.parallel_env(config=str(p)).reset()
+    hil_sim.parallel_env(config={"scenario": {"timeout_s": np.float64(30.0), "parked_max": np.int64(2)}}).reset()
+    with pytest.raises(ValueError, match="config: not expressible as JSON"):
+        hil_sim.parallel_env(config={"scenario": {"timeout_s": object()}})
     p.write_text(json.dumps({"scenario": {"timeout_s": -1.0}}))
     with pytest.raises(ValueError, match="timeout_s"):
         hil_sim.parallel_env(config=p)
@@ -83,12 +91,28 @@ def test_a_bad_action_is_a_value_error_naming_the_agent_and_changes_nothing(acti
     assert o1.keys() == o2.keys() and all(np.array_equal(o1[a], o2[a]) for a in o1)
 
 
+def run_gym(action, steps=6):
+    g = hil_sim.gym_env(seed=3)
+    g.reset()
+    return [g.step(action)[0] for _ in range(steps)]
+
+
 def test_actions_outside_the_box_are_clipped_to_it():
-    env, twin = live_env(), live_env()
-    a = env.agents[0]
-    o1 = env.step({x: np.array([50.0, -9.0], dtype=np.float32) for x in env.agents})[0]
-    o2 = twin.step({x: np.array([3.0, -0.6], dtype=np.float32) for x in twin.agents})[0]
-    assert np.array_equal(o1[a], o2[a])
+    # −7.5 m/s² lies within the plant's braking (−8) but outside the box (−6): clipped, it acts
+    # as −6; −5.9 acts otherwise (so the comparison can tell). The downlink takes one step, so
+    # several steps are compared.
+    box = run_gym(np.array([-6.0, -0.6], dtype=np.float32))
+    assert np.array_equal(run_gym(np.array([-7.5, -0.9], dtype=np.float32)), box)
+    assert not np.array_equal(run_gym(np.array([-5.9, -0.6], dtype=np.float32)), box)
+    # A finite float64 beyond float32's range is clipped too, not taken for infinity.
+    top = run_gym(np.array([3.0, 0.6], dtype=np.float32))
+    assert np.array_equal(run_gym(np.array([1e39, 1e39], dtype=np.float64)), top)
+    v, w = hil_sim.vector_env(1, cavs=1, seed=3), hil_sim.vector_env(1, cavs=1, seed=3)
+    v.reset(), w.reset()
+    for _ in range(4):
+        o1 = v.step(np.full((1, 1, 2), 1e39))[0]
+        o2 = w.step(np.array([[[3.0, 0.6]]], dtype=np.float32))[0]
+    assert np.array_equal(o1, o2)
 
 
 def test_unknown_absent_and_missing_agents_are_value_errors():
@@ -134,6 +158,10 @@ def test_stepping_before_reset_or_after_the_end_is_a_runtime_error():
 def test_vector_env_bad_input():
     with pytest.raises(ValueError, match="at least one"):
         hil_sim.vector_env(0)
+    with pytest.raises(ValueError, match="seed"):
+        hil_sim.vector_env(2, seed=-3)
+    with pytest.raises(RuntimeError, match="reset"):
+        hil_sim.vector_env(1).step(np.zeros((1, 1, 2), dtype=np.float32))
     with pytest.raises(ValueError, match="1 to 4096"):
         hil_sim.vector_env(5000)
     v = hil_sim.vector_env(2, cavs=2)

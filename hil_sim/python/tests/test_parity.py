@@ -29,7 +29,8 @@ def rust_trace(binary, tmp_path, cavs, seed, actions, config=None):
     f = tmp_path / f"actions-{cavs}-{seed}.json"
     # float32 → Python float is exact, and json writes a float that reads back as itself.
     f.write_text(json.dumps([[[float(a), float(s)] for a, s in step] for step in actions]))
-    cmd = [binary, "env-trace", "--cavs", str(cavs), "--seed", str(seed), "--actions", str(f)]
+    # As the Python module steps: the time limit a truncation, without its penalty.
+    cmd = [binary, "env-trace", "--cavs", str(cavs), "--seed", str(seed), "--actions", str(f), "--no-time-limit-penalty"]
     if config is not None:
         c = tmp_path / "config.json"
         c.write_text(json.dumps(config))
@@ -42,9 +43,10 @@ def rust_trace(binary, tmp_path, cavs, seed, actions, config=None):
     return lines
 
 
-def python_episode(cavs, seed, rng_seed, config=None):
+def python_episode(cavs, seed, rng_seed, config=None, wild=False):
     """Plays ``seed`` through the PettingZoo env; returns the per-step results and the full
-    action rows it sent (zeros for slots that were not agents)."""
+    action rows it sent (zeros for slots that were not agents). ``wild``: every fifth action
+    outside the box (the env clips it; so must the reference)."""
     env = hil_sim.parallel_env(cavs=cavs, config=config)
     rng = np.random.default_rng(rng_seed)
     obs, infos = env.reset(seed=seed)
@@ -52,6 +54,8 @@ def python_episode(cavs, seed, rng_seed, config=None):
     rows = []
     while env.agents:
         acts = {a: np.array([rng.uniform(-2.0, 2.0), rng.uniform(-0.05, 0.05)], dtype=np.float32) for a in env.agents}
+        if wild and len(rows) % 5 == 0:
+            acts = {a: np.array([rng.uniform(-9.0, 5.0), rng.uniform(-1.0, 1.0)], dtype=np.float32) for a in env.agents}
         row = np.zeros((cavs, 2), dtype=np.float32)
         for a, v in acts.items():
             row[int(a[4:])] = v
@@ -60,14 +64,21 @@ def python_episode(cavs, seed, rng_seed, config=None):
     return steps, rows
 
 
-CASES = [(1, 7, None), (3, 21, None), (3, 1004, None), (2, 55, {"v2i": {"uplink_latency_ms": 150.0, "loss": 0.1}})]
+CASES = [
+    (1, 7, None, False),
+    (3, 21, None, False),
+    (3, 1004, None, True),
+    (2, 55, {"v2i": {"uplink_latency_ms": 150.0, "loss": 0.1}}, False),
+    (1, 4, {"scenario": {"timeout_s": 12.0}}, False),  # ends on the time limit
+]
 
 
-@pytest.mark.parametrize("cavs, seed, config", CASES)
-def test_python_steps_equal_rust_env_bit_for_bit(hil_sim_bin, tmp_path, cavs, seed, config):
-    steps, rows = python_episode(cavs, seed, rng_seed=seed, config=config)
+@pytest.mark.parametrize("cavs, seed, config, wild", CASES)
+def test_python_steps_equal_rust_env_bit_for_bit(hil_sim_bin, tmp_path, cavs, seed, config, wild):
+    steps, rows = python_episode(cavs, seed, rng_seed=seed, config=config, wild=wild)
     trace = rust_trace(hil_sim_bin, tmp_path, cavs, seed, rows, config)
     assert len(trace) == len(steps), "one Rust line per Python step (and the reset)"
+    seen = set()
     for k, (line, step) in enumerate(zip(trace, steps)):
         obs = step[0]
         # Python's agents are the slots Rust holds active, plus those that just finished (a CAV
@@ -79,13 +90,16 @@ def test_python_steps_equal_rust_env_bit_for_bit(hil_sim_bin, tmp_path, cavs, se
             assert o.dtype == np.float32
             assert np.array_equal(o.view(np.uint32), line["obs"][n].view(np.uint32)), (k, agent)
             if step[1] is not None:
-                assert np.float32(step[1][agent]).view(np.uint32) == line["rewards"][n].view(np.uint32), (k, agent)
+                # An agent's first step pays it nothing (it took no action yet).
+                want = line["rewards"][n] if agent in seen else np.float32(0.0)
+                assert np.float32(step[1][agent]).view(np.uint32) == want.view(np.uint32), (k, agent)
+        seen |= set(obs)
     last, final = trace[-1], steps[-1]
     assert last["done"] and last["outcome"] in ("success", "collision", "off_road", "timeout")
     terms, truncs, infos = final[2], final[3], final[4]
     for agent in final[0]:
-        assert terms[agent] or truncs[agent]
-        assert truncs[agent] == (last["outcome"] == "timeout")
+        assert terms[agent] != truncs[agent]
+        assert terms[agent] == (infos[agent]["outcome"] in ("success", "collision", "off_road"))
     outcomes = {i["outcome"] for i in infos.values()}
     if last["outcome"] == "success":
         assert outcomes == {"success"}

@@ -4,9 +4,13 @@ Episode rules, shared by all three:
 
 - A CAV is an agent from the step the RSU's frame first holds it (it has spawned and its V2I
   report has arrived) until it has left the junction area (terminated, outcome ``success``) or
-  the episode ends. The episode ends on a collision, a CAV off the road (both: every agent
-  terminated) or a CAV out of time (every agent truncated: the time limit is a truncation).
-  When every CAV of the episode is through, the last one's termination ends it.
+  the episode ends. The episode ends on a collision, a CAV off the road, or a CAV out of time.
+  The CAVs that collided or left the road are terminated; every other agent is truncated (the
+  end was not its doing: a time limit, or another road user's failure), as our trainer
+  bootstraps them. When every CAV of the episode is through, the last one's termination ends it.
+- Rewards are the simulator's (``hil_sim::reward``), except that running out of time is not
+  charged its penalty: it is a truncation (``Env::set_time_limit_penalty``). An agent's first
+  reward comes with the step after the one it appeared on (it took no action before).
 - Between CAVs (one through, the next not yet in the frame) the simulator runs on by itself, so
   some agent is present at every step until the episode ends.
 - An action is ``[acceleration m/s², steering rate rad/s]``. It is sent to the CAV over the
@@ -38,9 +42,12 @@ def config_text(config):
     if config is None:
         return None
     if isinstance(config, Mapping):
-        return json.dumps(dict(config))
+        try:
+            return json.dumps(dict(config), default=_json_scalar)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"config: not expressible as JSON: {e}") from None
     if isinstance(config, os.PathLike):
-        with open(config, encoding="utf-8") as f:
+        with open(config, encoding="utf-8-sig") as f:
             config = f.read()
     if isinstance(config, str):
         text = config.strip()
@@ -48,11 +55,18 @@ def config_text(config):
             if text.startswith("["):
                 raise ValueError("config: a JSON object of fields is needed, not an array")
             if os.path.exists(config):
-                with open(config, encoding="utf-8") as f:
+                with open(config, encoding="utf-8-sig") as f:
                     return config_text(f.read())
             raise ValueError(f"config: neither a JSON object nor an existing file: {config[:60]!r}")
         return text
     raise ValueError(f"config: a dict, a JSON object string or a file path is needed, not {type(config).__name__}")
+
+
+def _json_scalar(x):
+    """numpy scalars (``np.float64(0.1)``, ``np.int64(3)``) as the numbers they hold."""
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"{type(x).__name__} is not a JSON value")
 
 
 def observation_space():
@@ -83,6 +97,8 @@ def token_spaces():
 
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+_LOW64 = np.array(_native.ACTION_LOW, dtype=np.float64)
+_HIGH64 = np.array(_native.ACTION_HIGH, dtype=np.float64)
 
 
 def checked_action(action, who):
@@ -105,7 +121,7 @@ class _Batch:
     """``n`` native environments and the arrays their steps are read into."""
 
     def __init__(self, n, map, cavs, config):
-        if not isinstance(cavs, (int, np.integer)) or not 1 <= cavs <= _native.MAX_CAVS:
+        if isinstance(cavs, bool) or not isinstance(cavs, (int, np.integer)) or not 1 <= cavs <= _native.MAX_CAVS:
             raise ValueError(f"cavs = {cavs!r}: must be an integer from 1 to {_native.MAX_CAVS}")
         if not isinstance(map, str):
             raise ValueError(f"map = {map!r}: a name (cross4, skew) or PATH.net.xml:JUNCTION_ID is needed")
@@ -186,7 +202,6 @@ class HilSimParallelEnv(ParallelEnv):
         self._obs_spaces = {a: observation_space() for a in self.possible_agents}
         self._act_spaces = {a: action_space() for a in self.possible_agents}
         self.agents = []
-        self._over = True
         self._gone = set()
         self.episode_seed = None
         self.render_mode = None
@@ -210,7 +225,6 @@ class HilSimParallelEnv(ParallelEnv):
         b = self._batch
         b.native.reset(0, self.episode_seed)
         b.read()
-        self._over = bool(b.done[0])
         self._gone = set()
         self.agents = [a for n, a in enumerate(self.possible_agents) if b.active[n]]
         states = b.native.cav_states(0)
@@ -235,16 +249,17 @@ class HilSimParallelEnv(ParallelEnv):
         b = self._batch
         live = self.agents
         a = np.zeros((b.cavs, 2), dtype=np.float32)
-        for agent, act in actions.items():
-            n = self._index.get(agent)
-            if n is None:
-                raise ValueError(f"unknown agent {agent!r}: the agents are {self.possible_agents}")
-            if agent not in live:
-                raise ValueError(f"{agent} is not driving now (agents now: {self.agents})")
-            if getattr(act, "shape", None) == (2,) and getattr(act, "dtype", None) in _FLOATS:
-                a[n] = act
-            else:
-                a[n] = checked_action(act, agent)
+        with np.errstate(over="ignore"):  # a float64 beyond float32's range: clipped below
+            for agent, act in actions.items():
+                n = self._index.get(agent)
+                if n is None:
+                    raise ValueError(f"unknown agent {agent!r}: the agents are {self.possible_agents}")
+                if agent not in live:
+                    raise ValueError(f"{agent} is not driving now (agents now: {self.agents})")
+                if getattr(act, "shape", None) == (2,) and getattr(act, "dtype", None) in _FLOATS:
+                    a[n] = act
+                else:
+                    a[n] = checked_action(act, agent)
         if len(actions) != len(live):
             missing = [x for x in live if x not in actions]
             raise ValueError(f"actions missing for {missing}: every agent in env.agents needs one")
@@ -253,8 +268,14 @@ class HilSimParallelEnv(ParallelEnv):
         try:
             b.native.step(a.reshape(-1))
         except ValueError:
-            bad = self.possible_agents[int(np.argwhere(~np.isfinite(a))[0][0])]
-            raise ValueError(f"{bad}: the action is not finite: {a[self._index[bad]].tolist()}") from None
+            # A non-finite action, or a finite float64 beyond float32's range (inf once cast):
+            # name the first, or clip the second in float64 and step.
+            for agent, act in actions.items():
+                v = np.asarray(act, dtype=np.float64)
+                if not np.all(np.isfinite(v)):
+                    raise ValueError(f"{agent}: the action is not finite: {v.tolist()}") from None
+                a[self._index[agent]] = np.clip(v, _LOW64, _HIGH64)
+            b.native.step(a.reshape(-1))
         b.read()
         ended = bool(b.done[0])
         outcome = b.native.outcome(0)
@@ -269,15 +290,17 @@ class HilSimParallelEnv(ParallelEnv):
         ]
         step_agents = live + new
         all_obs, all_rewards = b.obs.copy(), b.rewards.tolist()
-        timeout = ended and outcome == "timeout"
         obs, rewards, terms, truncs, infos = {}, {}, {}, {}, {}
         for agent in step_agents:
             n = self._index[agent]
             state = states[n]
-            term = state[2] or (ended and not timeout)
-            trunc = timeout and not term
+            # Terminal: through, collided or off the road (its own end); the others an episode
+            # end cuts off.
+            term = state[2] or state[3] is not None or state[5]
+            trunc = ended and not term
             obs[agent] = all_obs[n]
-            rewards[agent] = all_rewards[n]
+            # A new agent took no action yet: the step it appears on pays it nothing.
+            rewards[agent] = 0.0 if agent in new else all_rewards[n]
             terms[agent], truncs[agent] = term, trunc
             info = {"role": state[0], "active": bool(active[n]), "t": t}
             if tokens is not None:
@@ -291,7 +314,6 @@ class HilSimParallelEnv(ParallelEnv):
                 self._gone.add(agent)
             infos[agent] = info
         self.agents = [x for x in step_agents if not (terms[x] or truncs[x])]
-        self._over = ended or not self.agents
         return obs, rewards, terms, truncs, infos
 
     def render(self):
@@ -345,7 +367,8 @@ class HilSimGymEnv(gymnasium.Env):
             outcome = b.native.outcome(0)
             info = {"role": b.native.cav_states(0)[0][0], "active": False, "t": b.native.time(0),
                     "outcome": f"ended_by_{outcome}"}
-            return np.zeros(_native.OBS_DIM, dtype=np.float32), 0.0, outcome != "timeout", outcome == "timeout", info
+            # Not the CAV's doing: a truncation.
+            return np.zeros(_native.OBS_DIM, dtype=np.float32), 0.0, False, True, info
         obs, rew, term, trunc, infos = self._env.step({self._agent: action})
         a = self._agent
         return obs[a], rew[a], bool(term[a]), bool(trunc[a]), infos[a]
@@ -362,8 +385,10 @@ class HilSimVectorEnv:
     ended this step, else None), ``final_obs (n, cavs, OBS_DIM)`` (the ended episodes' last
     observations) and ``episode_seed (n,)``. An environment whose episode ended is reset in the
     same call with the next seed (``seed``, ``seed + 1``, … in order of resets), so the returned
-    ``obs`` of that row is the new episode's first. A slot's termination or truncation is set on
-    the step its CAV finished, or for every slot still driving when its episode ended.
+    ``obs`` of that row is the new episode's first. A slot terminates on the step its CAV is
+    through, or collides or leaves the road; the other slots still driving when an episode ends
+    are truncated. A slot's reward is 0 on the step its CAV appears and whenever it is not an
+    agent. ``step`` before ``reset`` is a ``RuntimeError``.
     """
 
     def __init__(self, n, map="cross4", cavs=1, seed=1, config=None):
@@ -376,6 +401,7 @@ class HilSimVectorEnv:
         self.single_action_space = action_space()
         self.episode_seed = np.zeros(self.n, dtype=np.uint64)
         self._driving = np.zeros((self.n, self.cavs), dtype=bool)
+        self._started = False
 
     def _reset_env(self, e):
         seed = self._next_seed
@@ -392,46 +418,59 @@ class HilSimVectorEnv:
         b.read()
         active = b.active.reshape(self.n, self.cavs).astype(bool)
         self._driving = active.copy()
+        self._started = True
         return b.obs.reshape(self.n, self.cavs, -1).copy(), {"active": active, "episode_seed": self.episode_seed.copy()}
 
     def step(self, actions):
-        a = np.asarray(actions, dtype=np.float32)
-        if a.shape != (self.n, self.cavs, 2):
-            raise ValueError(f"actions: shape {a.shape}, needs ({self.n}, {self.cavs}, 2)")
+        if not self._started:
+            raise RuntimeError("step() before reset(): call reset() first")
+        a64 = np.asarray(actions, dtype=np.float64)
+        if a64.shape != (self.n, self.cavs, 2):
+            raise ValueError(f"actions: shape {a64.shape}, needs ({self.n}, {self.cavs}, 2)")
         b = self._batch
-        # Non-finite actions are refused (naming environment and slot) and the others clipped to
-        # the box by the native step.
-        b.native.step(np.ascontiguousarray(a).reshape(-1))
+        # The native step refuses non-finite actions (naming environment and slot) and clips the
+        # others to the box; float64 values beyond float32's range are clipped here first.
+        with np.errstate(over="ignore"):
+            a = np.ascontiguousarray(a64, dtype=np.float32)
+        if not np.all(np.isfinite(a)) and np.all(np.isfinite(a64)):
+            a = np.clip(a64, _LOW64, _HIGH64).astype(np.float32)
+        b.native.step(a.reshape(-1))
         b.read()
         k = self.cavs
         obs = b.obs.reshape(self.n, k, -1).copy()
         rewards = b.rewards.reshape(self.n, k).copy()
         active = b.active.reshape(self.n, k).astype(bool)
         done = b.done.astype(bool)
-        # A slot that was an agent and is now through finished; an episode that ended ends every
-        # slot still driving.
         b.native.read_through(b.through)
         through = b.through.reshape(self.n, k).astype(bool)
-        terms = self._driving & through
-        self._driving = (self._driving | active) & ~through
+        before = self._driving
+        # A slot that drove and is now through terminates; one that appears now is an agent
+        # from now on, unpaid for this step (it took no action), unless its episode ended now.
+        new = active & ~before & ~through & ~done[:, None]
+        rewards[new] = 0.0
+        rewards[~(before | new)] = 0.0
+        terms = before & through
         truncs = np.zeros_like(terms)
+        driving = (before | new) & ~through
         outcomes = [None] * self.n
         final_obs = np.zeros_like(obs)
         for e in np.flatnonzero(done):
-            outcome = b.native.outcome(int(e))
-            outcomes[e] = outcome
-            # Every slot still driving ends with its episode: a time limit truncates it.
-            if outcome == "timeout":
-                truncs[e] |= self._driving[e]
-            else:
-                terms[e] |= self._driving[e]
+            outcomes[e] = b.native.outcome(int(e))
+            states = b.native.cav_states(int(e))
+            for n in np.flatnonzero(driving[e]):
+                # Collided or off the road: its own end; the others are cut off.
+                if states[n][3] is not None or states[n][5]:
+                    terms[e, n] = True
+                else:
+                    truncs[e, n] = True
             final_obs[e] = obs[e]
             self._reset_env(int(e))
         if done.any():
             b.read()
             obs[done] = b.obs.reshape(self.n, k, -1)[done]
             active[done] = b.active.reshape(self.n, k)[done].astype(bool)
-        self._driving[done] = active[done]
+            driving[done] = active[done]
+        self._driving = driving
         infos = {"active": active, "outcome": outcomes, "final_obs": final_obs, "episode_seed": self.episode_seed.copy()}
         return obs, rewards, terms, truncs, infos
 
