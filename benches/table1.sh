@@ -4,7 +4,7 @@
 # CAVs on cross4, and 3 CAVs on each unseen map; the baselines: `hil-sim episodes` with `rule`,
 # `rule-bev` and `aim`, 1 / 2 / 3 CAVs on cross4. The same seeds 1..EPISODES for every row.
 # Environment: WEIGHTS (weights/default), EPISODES (10000), ROWS (all | ours | baselines).
-# Needs ../shared/maps for the CARLA rows (skipped with a message when absent) and python3.
+# The CARLA rows use the towns built into hil_sim (town05:396, town07:169). Needs python3.
 # About 12 minutes for the ours rows at 10,000 episodes on this 2-core machine, 6 for the
 # baselines.
 set -euo pipefail
@@ -35,14 +35,10 @@ if [ "$rows" != baselines ]; then
     row "ours (filter on), unseen" skew 3 -- target/release/rsu-train eval --weights "$weights" \
         --map skew --cavs 3 --episodes "$episodes" --seed 1
     for town in Town05:396 Town07:169; do
-        net=../shared/maps/carla/${town%%:*}.net.xml
-        if [ -f "$net" ]; then
-            row "ours (filter on), unseen" "${town%%:*} junction ${town##*:}" 3 -- \
-                target/release/rsu-train eval --weights "$weights" --map "$net:${town##*:}" \
-                --cavs 3 --episodes "$episodes" --seed 1
-        else
-            echo "skipping ${town}: $net not found" >&2
-        fi
+        short=$(echo "${town%%:*}" | tr 'A-Z' 'a-z'):${town##*:}
+        row "ours (filter on), unseen" "${town%%:*} junction ${town##*:}" 3 -- \
+            target/release/rsu-train eval --weights "$weights" --map "$short" \
+            --cavs 3 --episodes "$episodes" --seed 1
     done
 fi
 if [ "$rows" != ours ]; then

@@ -2,19 +2,14 @@
 # The README's baseline table: rule, rule-bev and aim × 1/2/3 CAVs × cross4 and CARLA Town03's
 # junction 730, 2,000 episodes each, seeds 1..2000 (the same seeds for every controller).
 # Prints one JSON line per run to baselines.jsonl and a Markdown table to stdout.
-# Needs ../shared/maps for Town03 (skipped with a message when absent) and python3 for the table.
+# Town03 is built into hil_sim (town03:730). Needs python3 for the table.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 EPISODES=${EPISODES:-2000}
 cargo build --release -q -p hil_sim --bin hil-sim
 out=target/baselines.jsonl
 : > "$out"
-maps=(cross4)
-if [ -f ../shared/maps/carla/Town03.net.xml ]; then
-    maps+=(../shared/maps/carla/Town03.net.xml:730)
-else
-    echo "skipping Town03: ../shared/maps/carla/Town03.net.xml not found" >&2
-fi
+maps=(cross4 town03:730)
 for map in "${maps[@]}"; do
     for cavs in 1 2 3; do
         for c in rule rule-bev aim; do

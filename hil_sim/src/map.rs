@@ -180,8 +180,12 @@ pub struct Map {
 /// Why a map cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum MapError {
-    /// `--map` named no built-in map and no `PATH.net.xml:JUNCTION_ID`.
-    #[error("unknown map '{0}': expected cross4, skew or PATH.net.xml:JUNCTION_ID")]
+    /// `--map` named no built-in map, no CARLA town junction and no `PATH.net.xml:JUNCTION_ID`.
+    #[error(
+        "unknown map '{0}': expected cross4, skew, a CARLA town's junction as TOWN:JUNCTION_ID \
+         (town01 town02 town03 town04 town05 town06 town07 town10hd, e.g. town03:730) or \
+         PATH.net.xml:JUNCTION_ID"
+    )]
     UnknownMap(String),
     /// The network file could not be read.
     #[error("cannot read {path}: {source}")]
@@ -476,7 +480,8 @@ fn span_near(m: &Movement, o: &Movement) -> Option<[f64; 2]> {
     ])
 }
 
-/// Loads a map from a `--map` argument: `cross4`, `skew`, or `PATH.net.xml:JUNCTION_ID`.
+/// Loads a map from a `--map` argument: `cross4`, `skew`, a CARLA town's junction (`town03:730`,
+/// [`CARLA_TOWNS`]) or `PATH.net.xml:JUNCTION_ID`.
 pub fn load(spec: &str) -> Result<Map, MapError> {
     match spec {
         "cross4" => builtin::cross4(),
@@ -485,9 +490,66 @@ pub fn load(spec: &str) -> Result<Map, MapError> {
             Some((path, id)) if path.ends_with(".xml") && !id.is_empty() => {
                 crate::sumo::load_junction(std::path::Path::new(path), id)
             }
+            Some((town, id)) if !id.is_empty() => match carla_town(town) {
+                Some((name, file, text)) => crate::sumo::load_junction_text(text, name, file, id),
+                None => Err(MapError::UnknownMap(spec.to_string())),
+            },
             _ => Err(MapError::UnknownMap(spec.to_string())),
         },
     }
+}
+
+/// CARLA's towns as SUMO networks (MIT licence, `hil_sim/maps/carla/LICENSE-CARLA.txt`), built
+/// into the crate so that `town03:730` works from any directory: `(short name, file, text)`.
+pub const CARLA_TOWNS: [(&str, &str, &str); 8] = [
+    (
+        "town01",
+        "Town01.net.xml",
+        include_str!("../maps/carla/Town01.net.xml"),
+    ),
+    (
+        "town02",
+        "Town02.net.xml",
+        include_str!("../maps/carla/Town02.net.xml"),
+    ),
+    (
+        "town03",
+        "Town03.net.xml",
+        include_str!("../maps/carla/Town03.net.xml"),
+    ),
+    (
+        "town04",
+        "Town04.net.xml",
+        include_str!("../maps/carla/Town04.net.xml"),
+    ),
+    (
+        "town05",
+        "Town05.net.xml",
+        include_str!("../maps/carla/Town05.net.xml"),
+    ),
+    (
+        "town06",
+        "Town06.net.xml",
+        include_str!("../maps/carla/Town06.net.xml"),
+    ),
+    (
+        "town07",
+        "Town07.net.xml",
+        include_str!("../maps/carla/Town07.net.xml"),
+    ),
+    (
+        "town10hd",
+        "Town10HD.net.xml",
+        include_str!("../maps/carla/Town10HD.net.xml"),
+    ),
+];
+
+/// The built-in CARLA town called `name` (case-insensitive: `town03`, `Town03`).
+fn carla_town(name: &str) -> Option<(&'static str, &'static str, &'static str)> {
+    CARLA_TOWNS
+        .iter()
+        .find(|(short, _, _)| short.eq_ignore_ascii_case(name))
+        .copied()
 }
 
 pub mod builtin {

@@ -5,8 +5,8 @@
 //! junctions a network holds. `--map PATH.net.xml:ID` reaches the reader through
 //! [`crate::map::load`].
 //!
-//! ```no_run
-//! let map = hil_sim::sumo::load_junction("../shared/maps/carla/Town03.net.xml".as_ref(), "730")?;
+//! ```
+//! let map = hil_sim::sumo::load_junction("maps/carla/Town03.net.xml".as_ref(), "730")?;
 //! assert_eq!(map.approaches.len(), 4);
 //! # Ok::<(), hil_sim::map::MapError>(())
 //! ```
@@ -217,15 +217,21 @@ pub fn load_junction(path: &Path, id: &str) -> Result<Map, MapError> {
     let file = path
         .file_name()
         .map_or_else(|| shown.clone(), |f| f.to_string_lossy().into_owned());
+    load_junction_text(&text, &shown, &file, id)
+}
+
+/// [`load_junction`] on the text of a network: `shown` names it in errors and in the map's
+/// name (`{shown}:{id}`), `file` (its file name) makes the map's wire id.
+pub fn load_junction_text(text: &str, shown: &str, file: &str, id: &str) -> Result<Map, MapError> {
     let bad = |reason: String| MapError::BadNetwork {
-        path: shown.clone(),
+        path: shown.to_string(),
         reason,
     };
-    let doc = parse_xml(&text).map_err(bad)?;
+    let doc = parse_xml(text).map_err(bad)?;
     let net = Net::parse(&doc).map_err(bad)?;
     let junction = find_junction(&doc, id).map_err(bad)?;
     let name = format!("{shown}:{id}");
-    let built = build(&net, junction, name, map_id(&file, id)).map_err(bad)?;
+    let built = build(&net, junction, name, map_id(file, id)).map_err(bad)?;
     let Built { map, yields } = built;
     let mut map = map.finish()?;
     match yields {
@@ -1607,11 +1613,8 @@ mod tests {
     /// towns that has internal lanes.
     #[test]
     fn link_order_matches_int_lanes_on_the_carla_towns() {
-        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/maps/carla");
-        let Ok(entries) = std::fs::read_dir(dir) else {
-            eprintln!("skipping: ../shared/maps not found ({dir})");
-            return;
-        };
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/maps/carla");
+        let entries = std::fs::read_dir(dir).expect("the CARLA towns are in hil_sim/maps/carla");
         let mut checked = 0;
         for e in entries.flatten() {
             let p = e.path();

@@ -1,5 +1,5 @@
-//! The SUMO reader on CARLA's towns (read from `../shared/maps/carla`, skipped with a message when
-//! that folder is absent) and on small broken networks written to a temporary folder.
+//! The SUMO reader on CARLA's towns (in `hil_sim/maps/carla`, and built in as `town03:730` …)
+//! and on small broken networks written to a temporary folder.
 
 use std::path::{Path, PathBuf};
 
@@ -8,16 +8,13 @@ use hil_sim::map::{self, Map, MapError, Turn};
 use hil_sim::sumo::{self, APPROACH_LENGTH_M};
 use runtime::geometry::JunctionGeometry;
 
-const CARLA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/maps/carla");
+const CARLA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/maps/carla");
 
-/// The CARLA network `file`, or `None` (with a message) if the shared maps are absent.
+/// The CARLA network `file` (always there: the towns are in the repository).
 fn carla(file: &str) -> Option<PathBuf> {
-    let dir = Path::new(CARLA);
-    if !dir.is_dir() {
-        eprintln!("skipping: ../shared/maps not found (looked in {CARLA})");
-        return None;
-    }
-    Some(dir.join(file))
+    let p = Path::new(CARLA).join(file);
+    assert!(p.exists(), "{} is missing from the repository", p.display());
+    Some(p)
 }
 
 fn summary(m: &Map) -> String {
@@ -643,4 +640,36 @@ fn broken_networks_are_refused_with_the_reason() {
         let e = bad_network(tag, &text);
         assert!(e.contains(want), "{tag}: {e}");
     }
+}
+
+#[test]
+fn the_carla_towns_are_built_in_under_short_names() {
+    let short = map::load("town03:730").unwrap();
+    let by_path = map::load(&format!("{CARLA}/Town03.net.xml:730")).unwrap();
+    assert_eq!(short.name, "town03:730");
+    assert_eq!(
+        short.id, by_path.id,
+        "the wire id comes from the file name either way"
+    );
+    assert_eq!(short.movements.len(), by_path.movements.len());
+    assert_eq!(
+        short.route_map().unwrap(),
+        by_path.route_map().unwrap(),
+        "the same junction"
+    );
+    assert_eq!(
+        map::load("Town03:730").unwrap().movements.len(),
+        short.movements.len()
+    );
+    for (name, file, _) in map::CARLA_TOWNS {
+        assert!(Path::new(CARLA).join(file).is_file(), "{name}");
+    }
+    assert!(Path::new(CARLA).join("LICENSE-CARLA.txt").is_file());
+    let e = map::load("town99:1").unwrap_err().to_string();
+    assert!(
+        e.contains("unknown map 'town99:1'") && e.contains("town03:730"),
+        "{e}"
+    );
+    let e = map::load("town03:999999").unwrap_err().to_string();
+    assert!(e.contains("town03") && e.contains("999999"), "{e}");
 }

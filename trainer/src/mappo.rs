@@ -310,8 +310,8 @@ pub enum TimeLimit {
 /// First seed of the model-selection episodes ([`MappoConfig::select_every`]).
 pub const SELECT_SEED0: u64 = 1_000_000_001;
 
-/// CARLA Town03's main junction, relative to the repository root.
-pub const TOWN03_730: &str = "../shared/maps/carla/Town03.net.xml:730";
+/// CARLA Town03's main junction (built into hil_sim: `hil_sim::map::CARLA_TOWNS`).
+pub const TOWN03_730: &str = "town03:730";
 
 impl Default for MappoConfig {
     fn default() -> Self {
