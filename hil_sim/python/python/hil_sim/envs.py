@@ -151,6 +151,14 @@ class _Batch:
         return self._tokens
 
 
+def _agent_info(role, active, t, tokens=None, n=0):
+    """An agent's step info: its role, whether the frame holds it, the time, and its tokens."""
+    info = {"role": role, "active": bool(active), "t": t}
+    if tokens is not None:
+        info["tokens"] = _tokens_of(tokens, n)
+    return info
+
+
 def _tokens_of(tokens, n):
     ego, veh, ped, mask = tokens
     return {"ego": ego[n].copy(), "veh": veh[n].copy(), "ped": ped[n].copy(), "mask": mask[n].astype(np.int8)}
@@ -231,15 +239,11 @@ class HilSimParallelEnv(ParallelEnv):
         t = b.native.time(0)
         obs = {a: b.obs[self._index[a]].copy() for a in self.agents}
         tokens = b.tokens() if self._tokens else None
-        infos = {a: self._info(a, states, t, tokens) for a in self.agents}
+        infos = {}
+        for a in self.agents:
+            n = self._index[a]
+            infos[a] = _agent_info(states[n][0], b.active[n], t, tokens, n)
         return obs, infos
-
-    def _info(self, agent, states, t, tokens=None):
-        n = self._index[agent]
-        info = {"role": states[n][0], "active": bool(self._batch.active[n]), "t": t}
-        if tokens is not None:
-            info["tokens"] = _tokens_of(tokens, n)
-        return info
 
     def step(self, actions):
         if not self.agents:
@@ -302,9 +306,7 @@ class HilSimParallelEnv(ParallelEnv):
             # A new agent took no action yet: the step it appears on pays it nothing.
             rewards[agent] = 0.0 if agent in new else all_rewards[n]
             terms[agent], truncs[agent] = term, trunc
-            info = {"role": state[0], "active": bool(active[n]), "t": t}
-            if tokens is not None:
-                info["tokens"] = _tokens_of(tokens, n)
+            info = _agent_info(state[0], active[n], t, tokens, n)
             if term or trunc:
                 info["outcome"] = _cav_outcome(state, outcome)
                 if state[3] is not None:
@@ -355,7 +357,7 @@ class HilSimGymEnv(gymnasium.Env):
             # Background drivers collided before the CAV reached the RSU's frame: the episode is
             # over before it began. A zero observation; the first step ends it.
             b = self._env._batch
-            info = {"role": b.native.cav_states(0)[0][0], "active": False, "t": b.native.time(0)}
+            info = _agent_info(b.native.cav_states(0)[0][0], False, b.native.time(0))
             return np.zeros(_native.OBS_DIM, dtype=np.float32), info
         return obs[self._agent], infos[self._agent]
 
@@ -365,8 +367,8 @@ class HilSimGymEnv(gymnasium.Env):
             self._no_start = False
             b = self._env._batch
             outcome = b.native.outcome(0)
-            info = {"role": b.native.cav_states(0)[0][0], "active": False, "t": b.native.time(0),
-                    "outcome": f"ended_by_{outcome}"}
+            info = _agent_info(b.native.cav_states(0)[0][0], False, b.native.time(0))
+            info["outcome"] = f"ended_by_{outcome}"
             # Not the CAV's doing: a truncation.
             return np.zeros(_native.OBS_DIM, dtype=np.float32), 0.0, False, True, info
         obs, rew, term, trunc, infos = self._env.step({self._agent: action})
