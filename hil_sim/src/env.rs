@@ -41,12 +41,13 @@ use runtime::geometry::RouteMap;
 use runtime::obs::{self, Observation};
 use runtime::wire::BevFrame;
 
+use crate::controllers::{CavInput, Controller, Rule, Sensing};
 use crate::episode::{out_of_time, sub_seed, Outcome, Setup};
 use crate::map::MapError;
 use crate::record::AgentKind;
 use crate::reward::{self, CavStepInfo};
 use crate::scenario;
-use crate::sensors::Bev;
+use crate::sensors::{Bev, Perceived};
 use crate::v2i::Link;
 use crate::world::{Driver, World};
 
@@ -74,6 +75,10 @@ pub struct EnvStep {
     pub done: bool,
     /// Details.
     pub info: StepInfo,
+    /// Per CAV slot, with [`Env::set_expert`] on: the command the plant's privileged expert
+    /// would send now (`[acceleration m/s², steering rate rad/s]`, within the deployed limits;
+    /// `[0, 0]` for an inactive slot). Empty with the expert off.
+    pub expert: Vec<[f32; 2]>,
 }
 
 /// Where one CAV slot stands ([`Env::cav_state`]).
@@ -116,6 +121,7 @@ pub struct Env {
     last: EnvStep,
     link: Link,
     time_limit_penalty: bool,
+    expert: Option<Rule>,
 }
 
 /// Why an environment cannot be made.
@@ -161,9 +167,11 @@ impl Env {
                 rewards: vec![0.0; cavs],
                 done: true,
                 info: StepInfo::default(),
+                expert: Vec::new(),
             },
             link: Link::new(&setup.cfg, cavs, 0),
             time_limit_penalty: true,
+            expert: None,
         })
     }
 
@@ -174,6 +182,17 @@ impl Env {
     /// `info.cav[n].timed_out` is set either way.
     pub fn set_time_limit_penalty(&mut self, on: bool) {
         self.time_limit_penalty = on;
+    }
+
+    /// Whether each step also asks the plant's privileged expert what it would command
+    /// ([`EnvStep::expert`]; off by default). The expert is `rule-bev`'s driver
+    /// ([`crate::controllers::Rule`] with BEV sensing): it decides on the same BEV frame the
+    /// observations are built from, knows each CAV's own state exactly (as a CAV knows itself),
+    /// and keeps its memory (waiting and clear-way timers, tracks) across the episode's steps,
+    /// whatever actions are actually taken — so it labels the states the learner's own policy
+    /// visits (DAgger). Takes effect at the next [`Env::reset`].
+    pub fn set_expert(&mut self, on: bool) {
+        self.expert = on.then(|| Rule::new(Sensing::Bev));
     }
 
     /// CAV slots.
@@ -213,6 +232,9 @@ impl Env {
         self.world.load_schedule(sched);
         self.bev = Bev::new(sub_seed(seed, 2));
         self.link = Link::new(cfg, self.cavs, seed);
+        if let Some(e) = &mut self.expert {
+            e.reset(map);
+        }
         self.done = false;
         let idle = vec![[0.0f64, 0.0]; self.cavs];
         while (0..self.cavs).all(|n| self.world.cav_vehicle(n).is_none())
@@ -371,6 +393,62 @@ impl Env {
                 {
                     out.active[n] = true;
                 }
+            }
+        }
+        self.ask_expert();
+    }
+
+    /// Fills [`EnvStep::expert`] for the active slots (nothing with the expert off). The
+    /// expert's inputs are built as the episode runner builds `rule-bev`'s: every BEV object
+    /// but the CAV's own, the CAVs' ids, and the CAV's true state.
+    fn ask_expert(&mut self) {
+        let Some(expert) = &mut self.expert else {
+            self.last.expert.clear();
+            return;
+        };
+        let w = &self.world;
+        let out = &mut self.last;
+        out.expert.clear();
+        out.expert.resize(self.cavs, [0.0; 2]);
+        let objects: Vec<Perceived> = self
+            .frame
+            .objects()
+            .iter()
+            .map(Perceived::from_bev)
+            .collect();
+        let on_map: Vec<(usize, &crate::world::Vehicle)> = (0..self.cavs)
+            .filter_map(|n| w.cav_vehicle(n).map(|v| (n, v)))
+            .filter(|&(n, _)| w.cavs[n].exited_at.is_none())
+            .collect();
+        let ids: Vec<u32> = on_map.iter().map(|(_, v)| v.id).collect();
+        let own: Vec<Vec<Perceived>> = on_map
+            .iter()
+            .map(|(_, v)| objects.iter().filter(|o| o.id != v.id).copied().collect())
+            .collect();
+        let inputs: Vec<CavInput<'_>> = on_map
+            .iter()
+            .zip(&own)
+            .map(|(&(n, v), objs)| CavInput {
+                index: n,
+                id: v.id,
+                k: v.k,
+                params: v.params,
+                movement: v.movement,
+                s: v.s,
+                objects: objs,
+                cav_ids: &ids,
+                sight_clear: true,
+            })
+            .collect();
+        let mut cmds = vec![[0.0f64; 2]; inputs.len()];
+        expert.act(w.t, &w.map, &self.setup.info, &inputs, &mut cmds);
+        let (lo, hi) = (runtime::policy::ACTION_LOW, runtime::policy::ACTION_HIGH);
+        for (c, cmd) in inputs.iter().zip(&cmds) {
+            if out.active[c.index] && cmd.iter().all(|v| v.is_finite()) {
+                out.expert[c.index] = [
+                    (cmd[0] as f32).clamp(lo[0], hi[0]),
+                    (cmd[1] as f32).clamp(lo[1], hi[1]),
+                ];
             }
         }
     }

@@ -443,3 +443,54 @@ fn env_trace_refuses_a_bad_actions_file_with_one_line() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("/no/such/actions.json"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Plays `seed` in `env` (expert on), taking the expert's own commands; returns the outcome.
+fn expert_drives(env: &mut Env, seed: u64) -> Outcome {
+    let mut step = env.reset(seed).clone();
+    while !step.done {
+        assert_eq!(step.expert.len(), env.cavs(), "a label per slot");
+        for (n, e) in step.expert.iter().enumerate() {
+            let (lo, hi) = (runtime::policy::ACTION_LOW, runtime::policy::ACTION_HIGH);
+            assert!(e[0] >= lo[0] && e[0] <= hi[0] && e[1] >= lo[1] && e[1] <= hi[1]);
+            if !step.active[n] {
+                assert_eq!(*e, [0.0, 0.0], "an inactive slot has no label");
+            }
+        }
+        let actions = step.expert.clone();
+        step = env.step(&actions).clone();
+    }
+    step.info.outcome.expect("an ended episode has an outcome")
+}
+
+#[test]
+fn the_expert_labels_drive_as_rule_bev_does() {
+    // The labels are rule-bev's commands on the env's own frames: taking them, the env's
+    // episodes end as the runner's rule-bev episodes do (the runner draws other BEV noise, so
+    // a few outcomes may differ, not the rate).
+    let setup = Setup::new(map::load("cross4").unwrap(), SimConfig::default());
+    let mut env = Env::new(&setup, 2).unwrap();
+    assert!(
+        env.reset(5).expert.is_empty(),
+        "the expert is off by default"
+    );
+    env.set_expert(true);
+    let seeds = 1..=40u64;
+    let ours = seeds
+        .clone()
+        .filter(|&s| expert_drives(&mut env, s) != Outcome::Success)
+        .count();
+    let mut rule = hil_sim::controllers::by_name("rule-bev").unwrap();
+    let runner = seeds
+        .filter(|&s| {
+            hil_sim::episode::run(&setup, rule.as_mut(), 2, s, false)
+                .0
+                .outcome
+                != Outcome::Success
+        })
+        .count();
+    eprintln!("failures of 40: env with expert labels {ours}, runner rule-bev {runner}");
+    assert!(ours <= runner + 2, "env+expert {ours} vs rule-bev {runner}");
+    // Switched off, the labels go away.
+    env.set_expert(false);
+    assert!(env.reset(5).expert.is_empty());
+}
