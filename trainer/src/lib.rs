@@ -24,11 +24,15 @@
 //! - [`online`]: the stage end to end (curriculum, rollouts, updates, log rows); the binary
 //!   `rsu-train online` runs it.
 //!
+//! Ours, between the two: [`dagger`] (imitation of the plant's privileged expert on the states
+//! the actors' own driving visits; `rsu-train dagger`).
+//!
 //! Evaluation: [`eval`] judges a policy on the deployed code path (the runtime in-process as
 //! the controller of seeded hil_sim episodes, over threads); `rsu-train eval` runs it.
 #![warn(missing_docs)]
 
 pub mod cql;
+pub mod dagger;
 pub mod eval;
 pub mod frames;
 pub mod ind;

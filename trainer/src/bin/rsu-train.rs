@@ -14,6 +14,11 @@
 //!   each actor tensor), `config.json`, `summary.json` (with the run's budget: agent-steps,
 //!   gradient steps, summed learning rate, throughput) and `checkpoints/ep_NNNNN/` (valid
 //!   weight files).
+//! - `rsu-train dagger --init DIR --out DIR [--config FILE] [--seed S]`: DAgger (ours, see
+//!   `trainer::dagger`) from the actors in `--init`: the actors drive, the plant's privileged
+//!   expert labels every state they visit, and they are fitted to all labels so far. Writes
+//!   `left/straight/right.rsuw`, `dagger.csv` (one row per iteration), `config.json` and
+//!   `summary.json`.
 //! - `rsu-train all --out DIR [--config FILE] [--seed S]`: the whole pipeline from nothing with
 //!   one seed — synthetic recordings (`DIR/data`), offline (`DIR/offline`), online
 //!   (`DIR/online`), and `DIR/policy/` with the three weight files and `provenance.json`
@@ -54,8 +59,136 @@ enum Cmd {
     Eval(EvalArgs),
     /// Online stage: MAPPO in hil_sim from the offline actors.
     Online(OnlineArgs),
+    /// DAgger (ours): imitation of the plant's expert on the actors' own states.
+    Dagger(DaggerArgs),
     /// The whole pipeline from nothing: synthetic recordings, offline, online, export.
     All(AllArgs),
+}
+
+#[derive(clap::Args)]
+struct DaggerArgs {
+    /// The actors to start from (an offline stage's output, or any policy directory).
+    #[arg(long)]
+    init: PathBuf,
+    /// Output directory: left/straight/right.rsuw (the kept iteration's actors), dagger.csv
+    /// (one row per iteration), config.json and summary.json.
+    #[arg(long)]
+    out: PathBuf,
+    /// JSON file overriding fields of {"dagger": {...}, "online": {...}}: the stage's settings,
+    /// and the online stage's maps, curriculum, actor architecture and plant.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+/// `rsu-train dagger`'s configuration.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct DaggerStageConfig {
+    dagger: trainer::dagger::DaggerConfig,
+    online: OnlineConfig,
+}
+
+const DAGGER_COLUMNS: &str =
+    "iteration,beta,cavs,new_rows,rows,rollout_success_rate,loss,val_loss_before,val_loss,\
+eval_success_rate,eval_collisions,eval_off_road,eval_timeouts,rollout_s,fit_s,eval_s";
+
+fn run_dagger_stage(
+    cfg: &trainer::dagger::DaggerConfig,
+    online: &OnlineConfig,
+    init: &Path,
+    out: &Path,
+    seed: u64,
+) -> anyhow::Result<(serde_json::Value, [weights::WeightFile; 3])> {
+    let started = Instant::now();
+    let files = runtime::policy::read_dir(init)
+        .map_err(|e| anyhow::anyhow!("--init {}: {e}", init.display()))?;
+    let (setups, warnings) = trainer::online::load_maps(online)?;
+    for w in &warnings {
+        eprintln!("warning: {w}");
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut csv = String::from(DAGGER_COLUMNS);
+    csv.push('\n');
+    let total = cfg.iterations;
+    let result = trainer::dagger::run(cfg, &online.mappo, &setups, &files, seed, |r| {
+        eprintln!(
+            "dagger [{}/{total}] β {:.2} · {} CAV · {} rows · loss {:.4} (held out {:.4}) · rollouts {:.0} % · \
+             alone {:.1} % ({} coll, {} off, {} timeout) · {:.0} s",
+            r.iteration,
+            r.beta,
+            r.cavs,
+            r.rows,
+            r.loss,
+            r.val_loss,
+            100.0 * r.rollout_success_rate,
+            100.0 * r.eval_success_rate,
+            r.eval_failures[0],
+            r.eval_failures[1],
+            r.eval_failures[2],
+            started.elapsed().as_secs_f64()
+        );
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.3}\n",
+            r.iteration,
+            r.beta,
+            r.cavs,
+            r.new_rows,
+            r.rows,
+            r.rollout_success_rate,
+            r.loss,
+            r.val_loss_before,
+            r.val_loss,
+            r.eval_success_rate,
+            r.eval_failures[0],
+            r.eval_failures[1],
+            r.eval_failures[2],
+            r.seconds[0],
+            r.seconds[1],
+            r.seconds[2]
+        ));
+    })?;
+    std::fs::write(out.join("dagger.csv"), csv)?;
+    write_policy(out, &result.files)?;
+    let summary = serde_json::json!({
+        "command": "dagger",
+        "seed": seed,
+        "init": init.display().to_string(),
+        "iterations": result.rows.len(),
+        "kept_iteration": result.kept,
+        "initial_eval_success_rate": result.initial_eval_success_rate,
+        "rows": result.rows,
+        "maps_left_out": warnings,
+        "seconds_total": offline::seconds_since(started),
+    });
+    std::fs::write(
+        out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)? + "\n",
+    )?;
+    Ok((summary, result.files))
+}
+
+fn run_dagger(a: &DaggerArgs) -> anyhow::Result<serde_json::Value> {
+    let cfg = match &a.config {
+        None => DaggerStageConfig::default(),
+        Some(p) => read_over(p, DaggerStageConfig::default())?,
+    };
+    cfg.dagger.validate()?;
+    if cfg.dagger.iterations == 0 {
+        anyhow::bail!(
+            "config field `dagger.iterations`: 0 switches the stage off; give at least 1"
+        );
+    }
+    validate_online(&cfg.online)?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    std::fs::write(
+        a.out.join("config.json"),
+        serde_json::to_string_pretty(&cfg)? + "\n",
+    )?;
+    Ok(run_dagger_stage(&cfg.dagger, &cfg.online, &a.init, &a.out, a.seed)?.0)
 }
 
 #[derive(clap::Args)]
@@ -819,12 +952,12 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
 
 #[derive(clap::Args)]
 struct AllArgs {
-    /// Output directory: data/, offline/, online/ and policy/ (the three weight files and
-    /// provenance.json) are made in it.
+    /// Output directory: data/, offline/, dagger/ (when switched on), online/ and policy/ (the
+    /// three weight files and provenance.json) are made in it.
     #[arg(long)]
     out: PathBuf,
     /// JSON file overriding fields of the pipeline's configuration: {"recordings", "minutes",
-    /// "map", "offline": {...}, "online": {...}, "eval_episodes"}.
+    /// "map", "offline": {...}, "dagger": {...}, "online": {...}, "eval_episodes"}.
     #[arg(long)]
     config: Option<PathBuf>,
     /// The one seed of the whole pipeline.
@@ -865,6 +998,11 @@ struct AllConfig {
     /// recordings the averaged actor was still improving at 3,000 steps: 71 / 55 / 43 / 29 /
     /// 21 % failures at 1 CAV after 1,000 … 3,000 (cross4, 1,000 seeds, filter on).
     offline: OfflineConfig,
+    /// The DAgger stage between the offline and the online one (ours, not the paper's; see
+    /// `trainer::dagger`). Off (`iterations` 0) unless the configuration sets it: in the one
+    /// measurement so far it lowered the shipped policy's failures alone from 22.9 to 13.7 % at
+    /// 1 CAV, but it has not yet been run from offline actors through the whole pipeline.
+    dagger: trainer::dagger::DaggerConfig,
     /// The online stage.
     online: OnlineConfig,
     /// Evaluation episodes per CAV count (1, 2, 3) on the deployed code path.
@@ -884,6 +1022,10 @@ impl Default for AllConfig {
                     ..CqlConfig::default()
                 },
                 ..OfflineConfig::default()
+            },
+            dagger: trainer::dagger::DaggerConfig {
+                iterations: 0,
+                ..trainer::dagger::DaggerConfig::default()
             },
             online: OnlineConfig::default(),
             eval_episodes: 1000,
@@ -975,6 +1117,7 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
     }
     // Every stage's configuration is checked before the first stage runs.
     validate_offline(&cfg.offline)?;
+    cfg.dagger.validate()?;
     validate_online(&cfg.online)?;
     trainer::online::load_maps(&cfg.online)?;
     std::fs::create_dir_all(&a.out)
@@ -1011,10 +1154,18 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
         seed: a.seed,
         map: cfg.map.clone(),
     })?;
-    // 3. Online, from the offline actors.
+    // 3. DAgger, when switched on, from the offline actors.
+    let (dagger, online_init) = if cfg.dagger.iterations > 0 {
+        let dir = a.out.join("dagger");
+        let (summary, _) = run_dagger_stage(&cfg.dagger, &cfg.online, &offline_dir, &dir, a.seed)?;
+        (Some(summary), dir)
+    } else {
+        (None, offline_dir)
+    };
+    // 4. Online, from the offline (or DAgger) actors.
     let online_dir = a.out.join("online");
     let online = run_online(&OnlineArgs {
-        init: Some(offline_dir),
+        init: Some(online_init),
         out: online_dir.clone(),
         config: Some(stage_config("online", serde_json::to_value(&cfg.online)?)?),
         episodes: None,
@@ -1023,7 +1174,7 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
         no_attention: false,
         shared_actor: false,
     })?;
-    // 4. Export: the policy and its provenance, evaluated on the deployed code path.
+    // 5. Export: the policy and its provenance, evaluated on the deployed code path.
     let policy = a.out.join("policy");
     std::fs::create_dir_all(&policy)?;
     for r in [Role::Left, Role::Straight, Role::Right] {
@@ -1074,6 +1225,7 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
         "seconds_data": t_data,
         "seconds_training_total": train_s,
         "offline": offline,
+        "dagger": dagger,
         "online": online,
         "eval": {"map": cfg.map, "seed": 1, "safety_filter": true, "by_cavs": evals},
         "eval_policy_alone": {"map": cfg.map, "seed": 1, "safety_filter": false, "by_cavs": alone},
@@ -1092,6 +1244,7 @@ fn main() {
         Cmd::Offline(a) => run_offline(a).map(Some),
         Cmd::Eval(a) => run_eval(a).map(|()| None),
         Cmd::Online(a) => run_online(a).map(Some),
+        Cmd::Dagger(a) => run_dagger(a).map(Some),
         Cmd::All(a) => run_all(a).map(Some),
     };
     match result {
@@ -1166,5 +1319,9 @@ mod tests {
         back.online.mappo.episodes = full.online.mappo.episodes;
         back.eval_episodes = full.eval_episodes;
         assert_eq!(back, full, "nothing else differs");
+        assert_eq!(
+            full.dagger.iterations, 0,
+            "DAgger is switched on by configuration only"
+        );
     }
 }
