@@ -121,7 +121,19 @@ pub struct Env {
     last: EnvStep,
     link: Link,
     time_limit_penalty: bool,
-    expert: Option<Rule>,
+    expert: Option<(Rule, ExpertSensing)>,
+}
+
+/// What the privileged expert ([`Env::set_expert`]) perceives the other road users with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExpertSensing {
+    /// The RSU's BEV frame, the one the observations are built from (noise, misses and false
+    /// detections included): `rule-bev`'s own input.
+    Bev,
+    /// Every road user as it truly is (vehicles, pedestrians, parked cars): no noise, so its
+    /// decisions do not flicker with the detections.
+    GroundTruth,
 }
 
 /// Why an environment cannot be made.
@@ -185,14 +197,14 @@ impl Env {
     }
 
     /// Whether each step also asks the plant's privileged expert what it would command
-    /// ([`EnvStep::expert`]; off by default). The expert is `rule-bev`'s driver
-    /// ([`crate::controllers::Rule`] with BEV sensing): it decides on the same BEV frame the
-    /// observations are built from, knows each CAV's own state exactly (as a CAV knows itself),
-    /// and keeps its memory (waiting and clear-way timers, tracks) across the episode's steps,
+    /// ([`EnvStep::expert`]; `None`, the default, asks nothing). The expert is `rule-bev`'s
+    /// driver ([`crate::controllers::Rule`] with BEV sensing), perceiving the other road users
+    /// as `sensing` says; it knows each CAV's own state exactly (as a CAV knows itself), and
+    /// keeps its memory (waiting and clear-way timers, tracks) across the episode's steps,
     /// whatever actions are actually taken — so it labels the states the learner's own policy
     /// visits (DAgger). Takes effect at the next [`Env::reset`].
-    pub fn set_expert(&mut self, on: bool) {
-        self.expert = on.then(|| Rule::new(Sensing::Bev));
+    pub fn set_expert(&mut self, sensing: Option<ExpertSensing>) {
+        self.expert = sensing.map(|s| (Rule::new(Sensing::Bev), s));
     }
 
     /// CAV slots.
@@ -232,7 +244,7 @@ impl Env {
         self.world.load_schedule(sched);
         self.bev = Bev::new(sub_seed(seed, 2));
         self.link = Link::new(cfg, self.cavs, seed);
-        if let Some(e) = &mut self.expert {
+        if let Some((e, _)) = &mut self.expert {
             e.reset(map);
         }
         self.done = false;
@@ -399,10 +411,10 @@ impl Env {
     }
 
     /// Fills [`EnvStep::expert`] for the active slots (nothing with the expert off). The
-    /// expert's inputs are built as the episode runner builds `rule-bev`'s: every BEV object
-    /// but the CAV's own, the CAVs' ids, and the CAV's true state.
+    /// expert's inputs are built as the episode runner builds `rule-bev`'s: every perceived
+    /// object but the CAV's own, the CAVs' ids, and the CAV's true state.
     fn ask_expert(&mut self) {
-        let Some(expert) = &mut self.expert else {
+        let Some((expert, sensing)) = &mut self.expert else {
             self.last.expert.clear();
             return;
         };
@@ -410,12 +422,13 @@ impl Env {
         let out = &mut self.last;
         out.expert.clear();
         out.expert.resize(self.cavs, [0.0; 2]);
-        let objects: Vec<Perceived> = self
-            .frame
-            .objects()
-            .iter()
-            .map(Perceived::from_bev)
-            .collect();
+        let mut objects: Vec<Perceived> = Vec::new();
+        match sensing {
+            ExpertSensing::Bev => {
+                objects.extend(self.frame.objects().iter().map(Perceived::from_bev));
+            }
+            ExpertSensing::GroundTruth => crate::sensors::ground_truth(w, u32::MAX, &mut objects),
+        }
         let on_map: Vec<(usize, &crate::world::Vehicle)> = (0..self.cavs)
             .filter_map(|n| w.cav_vehicle(n).map(|v| (n, v)))
             .filter(|&(n, _)| w.cavs[n].exited_at.is_none())

@@ -5,7 +5,7 @@
 use std::process::Command;
 
 use hil_sim::config::SimConfig;
-use hil_sim::env::{trace_line, Env, VecEnv};
+use hil_sim::env::{trace_line, Env, ExpertSensing, VecEnv};
 use hil_sim::episode::{Outcome, Setup};
 use hil_sim::{map, vehicle};
 
@@ -464,8 +464,9 @@ fn expert_drives(env: &mut Env, seed: u64) -> Outcome {
 
 #[test]
 fn the_expert_labels_drive_as_rule_bev_does() {
-    // The labels are rule-bev's commands on the env's own frames: taking them, the env's
-    // episodes end as the runner's rule-bev episodes do (the runner draws other BEV noise, so
+    // The labels are rule-bev's commands (on the env's own frames, or on the true state):
+    // taking them, the env's episodes end as the runner's rule-bev episodes do (the runner
+    // draws other BEV noise and brakes up to 8 m/s² where the labels stop at the deployed 6, so
     // a few outcomes may differ, not the rate).
     let setup = Setup::new(map::load("cross4").unwrap(), SimConfig::default());
     let mut env = Env::new(&setup, 2).unwrap();
@@ -473,14 +474,10 @@ fn the_expert_labels_drive_as_rule_bev_does() {
         env.reset(5).expert.is_empty(),
         "the expert is off by default"
     );
-    env.set_expert(true);
     let seeds = 1..=40u64;
-    let ours = seeds
-        .clone()
-        .filter(|&s| expert_drives(&mut env, s) != Outcome::Success)
-        .count();
     let mut rule = hil_sim::controllers::by_name("rule-bev").unwrap();
     let runner = seeds
+        .clone()
         .filter(|&s| {
             hil_sim::episode::run(&setup, rule.as_mut(), 2, s, false)
                 .0
@@ -488,9 +485,32 @@ fn the_expert_labels_drive_as_rule_bev_does() {
                 != Outcome::Success
         })
         .count();
-    eprintln!("failures of 40: env with expert labels {ours}, runner rule-bev {runner}");
-    assert!(ours <= runner + 2, "env+expert {ours} vs rule-bev {runner}");
+    let mut labels = Vec::new();
+    for sensing in [ExpertSensing::Bev, ExpertSensing::GroundTruth] {
+        env.set_expert(Some(sensing));
+        let ours = seeds
+            .clone()
+            .filter(|&s| expert_drives(&mut env, s) != Outcome::Success)
+            .count();
+        eprintln!("failures of 40: env with {sensing:?} labels {ours}, runner rule-bev {runner}");
+        assert!(
+            ours <= runner + 2,
+            "{sensing:?}: env+expert {ours} vs rule-bev {runner}"
+        );
+        labels.push(env.reset(3).expert.clone());
+        for _ in 0..100 {
+            let a = env.last().expert.clone();
+            labels
+                .last_mut()
+                .unwrap()
+                .extend(env.step(&a).expert.clone());
+        }
+    }
+    assert_ne!(
+        labels[0], labels[1],
+        "the BEV's noise reaches the BEV expert's labels only"
+    );
     // Switched off, the labels go away.
-    env.set_expert(false);
+    env.set_expert(None);
     assert!(env.reset(5).expert.is_empty());
 }

@@ -25,7 +25,7 @@ use std::time::Instant;
 use ndarray::Array2;
 use serde::{Deserialize, Serialize};
 
-use hil_sim::env::Env;
+use hil_sim::env::{Env, ExpertSensing};
 use hil_sim::episode::{sub_seed, Outcome, Setup};
 use runtime::obs::Observation;
 use runtime::rng::Rng;
@@ -62,6 +62,10 @@ pub struct DaggerConfig {
     pub steer_weight: f64,
     /// The data set keeps at most this many rows per role (the oldest go first).
     pub max_rows: usize,
+    /// What the expert perceives the other road users with: `ground_truth` (the default:
+    /// every road user as it is, so its go / stop decisions do not flicker with the BEV's noise)
+    /// or `bev` (the frame the observations are built from: `rule-bev` exactly).
+    pub expert: ExpertSensing,
     /// Episodes of each CAV count of the curriculum run by the actors alone (no expert) after
     /// each iteration, on seeds of their own, for the log and to keep the best iteration.
     pub eval_episodes: usize,
@@ -78,6 +82,7 @@ impl Default for DaggerConfig {
             lr: 3e-4,
             steer_weight: 1.0,
             max_rows: 1_000_000,
+            expert: ExpertSensing::GroundTruth,
             eval_episodes: 100,
         }
     }
@@ -429,7 +434,7 @@ pub fn run(
                 ..setup.clone()
             };
             let mut envs = vec![Env::new(&setup, cavs)?; 2];
-            envs.iter_mut().for_each(|e| e.set_expert(true));
+            envs.iter_mut().for_each(|e| e.set_expert(Some(cfg.expert)));
             let jobs: Vec<u64> = (episode..episode + share)
                 .map(|e| sub_seed(seed, 0x6461_0000_0000 + e as u64))
                 .collect();
