@@ -76,9 +76,10 @@ pub struct EnvStep {
     /// Details.
     pub info: StepInfo,
     /// Per CAV slot, with [`Env::set_expert`] on: the command the plant's privileged expert
-    /// would send now (`[acceleration m/s², steering rate rad/s]`, within the deployed limits;
-    /// `[0, 0]` for an inactive slot). Empty with the expert off.
-    pub expert: Vec<[f32; 2]>,
+    /// would send now (`[acceleration m/s², steering rate rad/s]`, within the deployed limits),
+    /// or `None` for an inactive slot (or, which the rule never does, a non-finite command).
+    /// Empty with the expert off.
+    pub expert: Vec<Option<[f32; 2]>>,
 }
 
 /// Where one CAV slot stands ([`Env::cav_state`]).
@@ -202,9 +203,13 @@ impl Env {
     /// as `sensing` says; it knows each CAV's own state exactly (as a CAV knows itself), and
     /// keeps its memory (waiting and clear-way timers, tracks) across the episode's steps,
     /// whatever actions are actually taken — so it labels the states the learner's own policy
-    /// visits (DAgger). Takes effect at the next [`Env::reset`].
+    /// visits (DAgger). Switch it before [`Env::reset`]: switched on mid-episode it starts with
+    /// no memory. `None` also clears the last step's labels.
     pub fn set_expert(&mut self, sensing: Option<ExpertSensing>) {
         self.expert = sensing.map(|s| (Rule::new(Sensing::Bev), s));
+        if self.expert.is_none() {
+            self.last.expert.clear();
+        }
     }
 
     /// CAV slots.
@@ -421,7 +426,7 @@ impl Env {
         let w = &self.world;
         let out = &mut self.last;
         out.expert.clear();
-        out.expert.resize(self.cavs, [0.0; 2]);
+        out.expert.resize(self.cavs, None);
         let mut objects: Vec<Perceived> = Vec::new();
         match sensing {
             ExpertSensing::Bev => {
@@ -458,10 +463,10 @@ impl Env {
         let (lo, hi) = (runtime::policy::ACTION_LOW, runtime::policy::ACTION_HIGH);
         for (c, cmd) in inputs.iter().zip(&cmds) {
             if out.active[c.index] && cmd.iter().all(|v| v.is_finite()) {
-                out.expert[c.index] = [
+                out.expert[c.index] = Some([
                     (cmd[0] as f32).clamp(lo[0], hi[0]),
                     (cmd[1] as f32).clamp(lo[1], hi[1]),
-                ];
+                ]);
             }
         }
     }

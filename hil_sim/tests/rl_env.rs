@@ -451,12 +451,15 @@ fn expert_drives(env: &mut Env, seed: u64) -> Outcome {
         assert_eq!(step.expert.len(), env.cavs(), "a label per slot");
         for (n, e) in step.expert.iter().enumerate() {
             let (lo, hi) = (runtime::policy::ACTION_LOW, runtime::policy::ACTION_HIGH);
-            assert!(e[0] >= lo[0] && e[0] <= hi[0] && e[1] >= lo[1] && e[1] <= hi[1]);
-            if !step.active[n] {
-                assert_eq!(*e, [0.0, 0.0], "an inactive slot has no label");
+            match e {
+                Some(e) => {
+                    assert!(step.active[n], "only an active slot has a label");
+                    assert!(e[0] >= lo[0] && e[0] <= hi[0] && e[1] >= lo[1] && e[1] <= hi[1]);
+                }
+                None => assert!(!step.active[n], "every active slot has a label"),
             }
         }
-        let actions = step.expert.clone();
+        let actions: Vec<[f32; 2]> = step.expert.iter().map(|e| e.unwrap_or([0.0; 2])).collect();
         step = env.step(&actions).clone();
     }
     step.info.outcome.expect("an ended episode has an outcome")
@@ -499,7 +502,12 @@ fn the_expert_labels_drive_as_rule_bev_does() {
         );
         labels.push(env.reset(3).expert.clone());
         for _ in 0..100 {
-            let a = env.last().expert.clone();
+            let a: Vec<[f32; 2]> = env
+                .last()
+                .expert
+                .iter()
+                .map(|e| e.unwrap_or([0.0; 2]))
+                .collect();
             labels
                 .last_mut()
                 .unwrap()

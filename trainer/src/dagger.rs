@@ -1,7 +1,7 @@
 //! DAgger (Ross, Gordon & Bagnell 2011): the role actors learn by imitation on the states their
 //! **own** driving visits, labelled by the plant's privileged expert. This is ours, not the
-//! paper's: a stage between the offline and the online one, off by default in a bare
-//! `rsu-train online` and switched by [`DaggerConfig::iterations`] (0: off, the ablation).
+//! paper's: `rsu-train dagger` runs it alone, and in `rsu-train all` it runs between the offline
+//! and the online stage when its `iterations` are set (off by default there: the ablation).
 //!
 //! Why: behaviour cloning on recorded passes (the offline stage) sees only the recorded drivers'
 //! states. Once the actor drifts from them — closer to the car ahead, later at the stop line —
@@ -11,7 +11,8 @@
 //! each iteration drives episodes with the current actors (a share β of the agents, falling
 //! linearly from [`DaggerConfig::beta`] to 0, is driven by the expert instead), asks the expert
 //! what it would have commanded in every visited state ([`hil_sim::env::Env::set_expert`]:
-//! `rule-bev`'s driver on the same BEV frame the observation is built from), adds those
+//! `rule-bev`'s driver, on the true state or on the BEV frame the observation is built from,
+//! [`DaggerConfig::expert`]), adds those
 //! (observation, command) pairs to one growing data set, and fits the actors to all of it.
 //!
 //! The fit is the deployed action's squared error in the squashed space:
@@ -42,13 +43,14 @@ use crate::transitions::ActionLimits;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DaggerConfig {
-    /// Iterations (rollouts, then a fit on everything gathered so far); 0 switches the stage
-    /// off.
+    /// Iterations (rollouts, then a fit on everything gathered so far); at least 1 to run the
+    /// stage (`rsu-train all` takes 0 as "off").
     pub iterations: usize,
     /// Episodes per iteration.
     pub episodes: usize,
     /// Share of the agents driven by the expert in the first iteration; it falls linearly to 0
-    /// in the last. 1 makes the first iteration pure demonstrations.
+    /// in the last (with one iteration it stays). 1 makes the first iteration pure
+    /// demonstrations.
     pub beta: f64,
     /// Passes over each actor's training rows per iteration (Adam, uniform minibatches from the
     /// whole data set; at least one gradient step).
@@ -60,7 +62,8 @@ pub struct DaggerConfig {
     /// Weight of the steering rate's error against the acceleration's (1: equal, in the
     /// squashed space).
     pub steer_weight: f64,
-    /// The data set keeps at most this many rows per role (the oldest go first).
+    /// The data set keeps at most this many rows per actor (the oldest go first; one actor for
+    /// all roles with `shared_actor`).
     pub max_rows: usize,
     /// What the expert perceives the other road users with: `ground_truth` (the default:
     /// every road user as it is, so its go / stop decisions do not flicker with the BEV's noise)
@@ -123,7 +126,8 @@ impl DaggerConfig {
         Ok(())
     }
 
-    /// The expert's share of the agents in iteration `i` (from 0).
+    /// The expert's share of the agents in iteration `i` (from 0): [`DaggerConfig::beta`]
+    /// falling linearly to 0 at the last iteration; with one iteration, `beta`.
     pub fn beta_at(&self, i: usize) -> f64 {
         if self.iterations <= 1 {
             return self.beta;
@@ -154,8 +158,10 @@ pub struct DaggerRow {
     /// The same error after the fit on the held-out rows (every tenth episode's, never trained
     /// on), pooled over the actors.
     pub val_loss: f64,
-    /// Success share of the actors alone on the evaluation episodes (every CAV count of the
-    /// curriculum, pooled), after the fit.
+    /// Success share of the actors alone on the evaluation episodes, after the fit: every CAV
+    /// count of the curriculum, pooled, on the first map in its configured scene, the same seeds
+    /// every iteration (so the kept iteration's figure is the best of several and reads high;
+    /// judge the result with `rsu-train eval` on seeds of its own).
     pub eval_success_rate: f64,
     /// Of those: collisions, off-road, timeouts.
     pub eval_failures: [usize; 3],
@@ -217,7 +223,10 @@ fn data_loss(actors: &[PolicyNet], data: &Data, steer_weight: f32) -> f64 {
             n += obs.len();
         }
     }
-    sum / n.max(1) as f64
+    if n == 0 {
+        return f64::NAN;
+    }
+    sum / n as f64
 }
 
 /// An expert command in m/s², rad/s mapped to the squashed space `(−1, 1)` (the inverse of
@@ -250,7 +259,7 @@ fn rollout(
         for n in (0..cavs).filter(|&n| step.active[n]) {
             let o = step.obs[n];
             let a = actor_of[role_of(&o)];
-            let label = step.expert.get(n).copied();
+            let label = step.expert.get(n).copied().flatten();
             if let Some(l) = label {
                 rows.push((a, o, squash_target(l)));
             }
@@ -326,8 +335,9 @@ fn evaluate(
     Ok((ok as f64 / n, fails))
 }
 
-/// One gradient step of actor `net` on the rows `idx` of its data; returns the mean weighted
-/// squared error.
+/// One gradient step of actor `net` on the rows `idx` of its data (the gradient's norm clipped
+/// at 1, as the online stage's default `max_grad_norm`); returns the mean weighted squared
+/// error.
 fn fit_step(
     net: &mut PolicyNet,
     opt: &mut Adam<f32>,
@@ -443,10 +453,11 @@ pub fn run(
                 let mut rng = Rng::new(sub_seed(s, 7));
                 rollout(env, s, &actors, actor_of, beta, &mut rng)
             });
-            for (k, (labelled, outcome)) in results.into_iter().enumerate() {
+            for (j, (labelled, outcome)) in results.into_iter().enumerate() {
                 successes += usize::from(outcome == Outcome::Success);
                 gathered += labelled.len();
-                let into = if (episode - share + k) % 10 == 9 {
+                // Every tenth episode of the run is held out.
+                let into = if (episode - share + j) % 10 == 9 {
                     &mut val
                 } else {
                     &mut data
@@ -491,31 +502,30 @@ pub fn run(
             }
             tail
         };
-        let tails: Vec<(f64, usize)> = if threads < 2 {
-            actors
-                .iter_mut()
-                .zip(opts.iter_mut())
-                .zip(fit_rngs.iter_mut())
-                .enumerate()
-                .map(|(a, ((net, opt), rng))| fit(net, opt, rng, &data.obs[a], &data.target[a]))
-                .collect()
+        let mut jobs: Vec<(&mut PolicyNet, &mut Adam<f32>, &mut Rng, usize)> = actors
+            .iter_mut()
+            .zip(opts.iter_mut())
+            .zip(fit_rngs.iter_mut())
+            .enumerate()
+            .map(|(a, ((net, opt), rng))| (net, opt, rng, a))
+            .collect();
+        let run_jobs = |jobs: &mut [(&mut PolicyNet, &mut Adam<f32>, &mut Rng, usize)]| {
+            jobs.iter_mut()
+                .map(|(net, opt, rng, a)| fit(net, opt, rng, &data.obs[*a], &data.target[*a]))
+                .collect::<Vec<_>>()
+        };
+        // At most two threads (the machine's cores): the first actor (or two) here, the rest
+        // beside it.
+        let tails: Vec<(f64, usize)> = if threads < 2 || jobs.len() < 2 {
+            run_jobs(&mut jobs)
         } else {
+            let half = jobs.len().div_ceil(2);
+            let (mine, theirs) = jobs.split_at_mut(half);
             std::thread::scope(|s| {
-                let handles: Vec<_> = actors
-                    .iter_mut()
-                    .zip(opts.iter_mut())
-                    .zip(fit_rngs.iter_mut())
-                    .enumerate()
-                    .map(|(a, ((net, opt), rng))| {
-                        let (obs, target) = (&data.obs[a], &data.target[a]);
-                        let fit = &fit;
-                        s.spawn(move || fit(net, opt, rng, obs, target))
-                    })
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| h.join().expect("DAgger fit thread"))
-                    .collect()
+                let other = s.spawn(|| run_jobs(theirs));
+                let mut t = run_jobs(mine);
+                t.extend(other.join().expect("DAgger fit thread"));
+                t
             })
         };
         let tail = tails

@@ -62,7 +62,7 @@ fn run(cfg: &DaggerConfig, threads: usize) -> (Vec<DaggerRow>, Vec<Vec<u8>>, f64
 fn runs_repeat_byte_for_byte_and_do_not_depend_on_the_thread_count() {
     let cfg = DaggerConfig {
         iterations: 2,
-        episodes: 4,
+        episodes: 5,
         epochs: 0.5,
         minibatch: 64,
         eval_episodes: 2,
@@ -79,9 +79,11 @@ fn runs_repeat_byte_for_byte_and_do_not_depend_on_the_thread_count() {
     assert_eq!(a.0[1].beta, 0.0);
     let b = run(&cfg, 2);
     let c = run(&cfg, 1);
-    assert_eq!(a.0, b.0, "same seed, same rows");
+    // Compared as text: the first row's held-out error is NaN.
+    let text = |r: &[DaggerRow]| format!("{r:?}");
+    assert_eq!(text(&a.0), text(&b.0), "same seed, same rows");
     assert_eq!(a.1, b.1, "same seed, same weight bytes");
-    assert_eq!(a.0, c.0, "one thread or two");
+    assert_eq!(text(&a.0), text(&c.0), "one thread or two");
     assert_eq!(a.1, c.1);
 }
 

@@ -110,6 +110,11 @@ fn run_dagger_stage(
         eprintln!("warning: {w}");
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let stage = serde_json::json!({"dagger": cfg, "online": online});
+    std::fs::write(
+        out.join("config.json"),
+        serde_json::to_string_pretty(&stage)? + "\n",
+    )?;
     let mut csv = String::from(DAGGER_COLUMNS);
     csv.push('\n');
     let total = cfg.iterations;
@@ -150,7 +155,9 @@ fn run_dagger_stage(
             r.seconds[2]
         ));
     })?;
-    std::fs::write(out.join("dagger.csv"), csv)?;
+    let csv_path = out.join("dagger.csv");
+    std::fs::write(&csv_path, csv)
+        .with_context(|| format!("cannot write {}", csv_path.display()))?;
     write_policy(out, &result.files)?;
     let summary = serde_json::json!({
         "command": "dagger",
@@ -182,12 +189,6 @@ fn run_dagger(a: &DaggerArgs) -> anyhow::Result<serde_json::Value> {
         );
     }
     validate_online(&cfg.online)?;
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create {}", a.out.display()))?;
-    std::fs::write(
-        a.out.join("config.json"),
-        serde_json::to_string_pretty(&cfg)? + "\n",
-    )?;
     Ok(run_dagger_stage(&cfg.dagger, &cfg.online, &a.init, &a.out, a.seed)?.0)
 }
 
@@ -1001,7 +1002,8 @@ struct AllConfig {
     /// The DAgger stage between the offline and the online one (ours, not the paper's; see
     /// `trainer::dagger`). Off (`iterations` 0) unless the configuration sets it: in the one
     /// measurement so far it lowered the shipped policy's failures alone from 22.9 to 13.7 % at
-    /// 1 CAV, but it has not yet been run from offline actors through the whole pipeline.
+    /// 1 CAV (with the BEV expert, `"expert": "bev"`), but it has not yet been run from
+    /// offline actors through the whole pipeline.
     dagger: trainer::dagger::DaggerConfig,
     /// The online stage.
     online: OnlineConfig,
