@@ -83,6 +83,30 @@ pub struct CavInput<'a> {
     pub sight_clear: bool,
 }
 
+impl<'a> CavInput<'a> {
+    /// CAV `index` as the runner hands it to a controller: its vehicle's true state, the road
+    /// users it perceives (`objects`, without itself) and the ids of the CAVs on the map.
+    pub fn of_vehicle(
+        index: usize,
+        v: &crate::world::Vehicle,
+        objects: &'a [Perceived],
+        cav_ids: &'a [u32],
+        sight_clear: bool,
+    ) -> CavInput<'a> {
+        CavInput {
+            index,
+            id: v.id,
+            k: v.k,
+            params: v.params,
+            movement: v.movement,
+            s: v.s,
+            objects,
+            cav_ids,
+            sight_clear,
+        }
+    }
+}
+
 /// A CAV controller.
 pub trait Controller {
     /// Name, as given to `--controller`.

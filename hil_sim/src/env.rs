@@ -446,17 +446,7 @@ impl Env {
         let inputs: Vec<CavInput<'_>> = on_map
             .iter()
             .zip(&own)
-            .map(|(&(n, v), objs)| CavInput {
-                index: n,
-                id: v.id,
-                k: v.k,
-                params: v.params,
-                movement: v.movement,
-                s: v.s,
-                objects: objs,
-                cav_ids: &ids,
-                sight_clear: true,
-            })
+            .map(|(&(n, v), objs)| CavInput::of_vehicle(n, v, objs, &ids, true))
             .collect();
         let mut cmds = vec![[0.0f64; 2]; inputs.len()];
         expert.act(w.t, &w.map, &self.setup.info, &inputs, &mut cmds);

@@ -348,17 +348,8 @@ pub fn run_inspect(
             .zip(own.iter())
             .filter_map(|(&n, objs)| {
                 let v = world.cav_vehicle(n)?;
-                Some(CavInput {
-                    index: n,
-                    id: v.id,
-                    k: v.k,
-                    params: v.params,
-                    movement: v.movement,
-                    s: v.s,
-                    objects: objs,
-                    cav_ids: &ids,
-                    sight_clear: use_bev || sight_clear(&world, n),
-                })
+                let clear = use_bev || sight_clear(&world, n);
+                Some(CavInput::of_vehicle(n, v, objs, &ids, clear))
             })
             .collect();
         let out = &mut out[..inputs.len()];

@@ -406,20 +406,22 @@ pub fn run(
     counts.dedup();
     let eval_seed = sub_seed(seed, 0x6576);
     let threads = m.threads;
-    let initial = if cfg.eval_episodes > 0 {
+    // The actors alone on the evaluation seeds (NaN and no failures without an evaluation).
+    let score = |actors: &[PolicyNet]| -> anyhow::Result<(f64, [usize; 3])> {
+        if cfg.eval_episodes == 0 {
+            return Ok((f64::NAN, [0; 3]));
+        }
         evaluate(
             &setups[0],
             &counts,
             cfg.eval_episodes,
-            &actors,
+            actors,
             actor_of,
             threads,
             eval_seed,
-        )?
-        .0
-    } else {
-        f64::NAN
+        )
     };
+    let initial = score(&actors)?.0;
     let mut best = (initial, 0usize, actors.clone());
     let mut data = Data::new(actors.len());
     let mut val = Data::new(actors.len());
@@ -533,19 +535,7 @@ pub fn run(
             .fold((0.0, 0usize), |acc, t| (acc.0 + t.0, acc.1 + t.1));
         let fit_s = t1.elapsed().as_secs_f64();
         let t2 = Instant::now();
-        let (eval_success_rate, eval_failures) = if cfg.eval_episodes > 0 {
-            evaluate(
-                &setups[0],
-                &counts,
-                cfg.eval_episodes,
-                &actors,
-                actor_of,
-                threads,
-                eval_seed,
-            )?
-        } else {
-            (f64::NAN, [0; 3])
-        };
+        let (eval_success_rate, eval_failures) = score(&actors)?;
         let row = DaggerRow {
             iteration: it + 1,
             beta,

@@ -4,23 +4,16 @@
 
 mod common;
 
-use hil_sim::config::SimConfig;
 use hil_sim::episode::Setup;
 use runtime::rng::Rng;
 use trainer::dagger::{self, DaggerConfig, DaggerRow};
 use trainer::mappo::{MappoConfig, PolicyNet, Stage};
 use weights::{Role, WeightFile};
 
-/// cross4 with no other road user, a 20 s timeout.
-fn trivial_sim() -> SimConfig {
-    let mut sim = SimConfig::default();
-    sim.traffic.major_rate_vph = 0.0;
-    sim.traffic.minor_rate_vph = 0.0;
-    sim.pedestrians.rate_per_crosswalk_ph = 0.0;
-    sim.scenario.parked_share = 0.0;
-    sim.scenario.conflict_share = 0.0;
+/// The trivial scene without the BEV's false detections either.
+fn trivial_sim() -> hil_sim::config::SimConfig {
+    let mut sim = common::trivial_sim();
     sim.bev.false_positives_per_frame = 0.0;
-    sim.scenario.timeout_s = 20.0;
     sim
 }
 
@@ -139,16 +132,19 @@ fn the_dagger_command_writes_its_outputs_and_refuses_bad_input() {
                    "sim": serde_json::to_value(trivial_sim()).unwrap()},
     });
     let out = dir.join("out");
-    let p = cfg(good.clone());
-    let o = run(&[
-        "dagger",
-        "--init",
-        init.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--config",
-        p.to_str().unwrap(),
-    ]);
+    let dagger = |json: serde_json::Value| {
+        let p = cfg(json);
+        run(&[
+            "dagger",
+            "--init",
+            init.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--config",
+            p.to_str().unwrap(),
+        ])
+    };
+    let o = dagger(good.clone());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for f in [
         "left.rsuw",
@@ -176,19 +172,11 @@ fn the_dagger_command_writes_its_outputs_and_refuses_bad_input() {
         (off, "dagger.iterations"),
         (unknown, "betta"),
     ] {
-        let p = cfg(json);
-        let o = run(&[
-            "dagger",
-            "--init",
-            init.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--config",
-            p.to_str().unwrap(),
-        ]);
+        let o = dagger(json);
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{err}");
         assert!(err.contains(needle), "{needle} named: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
     }
     let o = run(&[
         "dagger",

@@ -3,22 +3,9 @@
 //! name; and a short seeded run on the trivial scene improves the deployed policy's return (the
 //! learning test of the update alone is `mappo::bandit`).
 
-use hil_sim::config::SimConfig;
 use trainer::mappo::{MappoConfig, Stage};
 use trainer::online::{self, OnlineConfig, OnlineRow};
 use weights::Role;
-
-/// The trivial scene: cross4 with no other road user, 1 CAV, a 20 s timeout.
-fn trivial_sim() -> SimConfig {
-    let mut sim = SimConfig::default();
-    sim.traffic.major_rate_vph = 0.0;
-    sim.traffic.minor_rate_vph = 0.0;
-    sim.pedestrians.rate_per_crosswalk_ph = 0.0;
-    sim.scenario.parked_share = 0.0;
-    sim.scenario.conflict_share = 0.0;
-    sim.scenario.timeout_s = 20.0;
-    sim
-}
 
 /// A small learner for the trivial scene.
 fn tiny(episodes: usize, threads: usize) -> OnlineConfig {
@@ -41,7 +28,7 @@ fn tiny(episodes: usize, threads: usize) -> OnlineConfig {
             checkpoint_every: 0,
             ..MappoConfig::default()
         },
-        sim: trivial_sim(),
+        sim: common::trivial_sim(),
     }
 }
 

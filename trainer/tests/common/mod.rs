@@ -11,6 +11,19 @@ use hil_sim::episode::{self, Setup};
 use hil_sim::record::Recording;
 use weights::Role;
 
+/// The trivial scene: cross4's configuration with no other road user (no traffic, pedestrians
+/// or parked cars; the BEV's false detections stay) and a 20 s timeout.
+pub fn trivial_sim() -> SimConfig {
+    let mut sim = SimConfig::default();
+    sim.traffic.major_rate_vph = 0.0;
+    sim.traffic.minor_rate_vph = 0.0;
+    sim.pedestrians.rate_per_crosswalk_ph = 0.0;
+    sim.scenario.parked_share = 0.0;
+    sim.scenario.conflict_share = 0.0;
+    sim.scenario.timeout_s = 20.0;
+    sim
+}
+
 /// A fresh directory for one test.
 pub fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("trainer-{}-{name}", std::process::id()));
