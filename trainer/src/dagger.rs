@@ -367,14 +367,15 @@ fn fit_step(
     loss
 }
 
-/// Runs the stage from the actors of `init` (left, straight, right) on `setups` (the online
-/// stage's maps, loaded) with the online stage's curriculum and architecture settings `m`.
-/// `on_row` sees each iteration's row as it is made.
+/// Runs the stage from the actors of `init` (left, straight, right), or from fresh ones of the
+/// online stage's architecture (`m.hidden`, its head centred as [`MappoConfig::centred_head`]
+/// says) when `None`, on `setups` (the online stage's maps, loaded) with the online stage's
+/// curriculum and settings `m`. `on_row` sees each iteration's row as it is made.
 pub fn run(
     cfg: &DaggerConfig,
     m: &MappoConfig,
     setups: &[Setup],
-    init: &[WeightFile; 3],
+    init: Option<&[WeightFile; 3]>,
     seed: u64,
     mut on_row: impl FnMut(&DaggerRow),
 ) -> anyhow::Result<DaggerResult> {
@@ -387,15 +388,22 @@ pub fn run(
     );
     let mut init_rng = Rng::new(sub_seed(seed, 0x6461_6767));
     let d = if m.attention { m.d_model } else { 0 };
+    let mut make = |role: usize| match init {
+        Some(files) => {
+            PolicyNet::from_file(&files[role], d, m.heads, m.init_log_std, &mut init_rng)
+        }
+        None => {
+            let mut net = PolicyNet::new(&m.hidden, d, m.heads, m.init_log_std, &mut init_rng);
+            if m.centred_head {
+                net.centre_head();
+            }
+            net
+        }
+    };
     let (mut actors, actor_of): (Vec<PolicyNet>, [usize; 3]) = if m.shared_actor {
-        let s = Role::Straight as usize;
-        let net = PolicyNet::from_file(&init[s], d, m.heads, m.init_log_std, &mut init_rng);
-        (vec![net], [0, 0, 0])
+        (vec![make(Role::Straight as usize)], [0, 0, 0])
     } else {
-        let nets = (0..3)
-            .map(|r| PolicyNet::from_file(&init[r], d, m.heads, m.init_log_std, &mut init_rng))
-            .collect();
-        (nets, [0, 1, 2])
+        ((0..3).map(&mut make).collect(), [0, 1, 2])
     };
     let mut opts: Vec<Adam<f32>> = actors.iter().map(|_| Adam::new(cfg.lr as f32)).collect();
     let mut fit_rngs: Vec<Rng> = (0..actors.len())

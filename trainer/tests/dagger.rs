@@ -38,7 +38,7 @@ fn fresh() -> [WeightFile; 3] {
 
 fn run(cfg: &DaggerConfig, threads: usize) -> (Vec<DaggerRow>, Vec<Vec<u8>>, f64) {
     let setup = Setup::new(hil_sim::map::load("cross4").unwrap(), trivial_sim());
-    let r = dagger::run(cfg, &mappo(threads), &[setup], &fresh(), 3, |_| {}).unwrap();
+    let r = dagger::run(cfg, &mappo(threads), &[setup], Some(&fresh()), 3, |_| {}).unwrap();
     let rows = r
         .rows
         .iter()

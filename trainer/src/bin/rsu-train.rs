@@ -68,8 +68,11 @@ enum Cmd {
 #[derive(clap::Args)]
 struct DaggerArgs {
     /// The actors to start from (an offline stage's output, or any policy directory).
-    #[arg(long)]
-    init: PathBuf,
+    #[arg(long, required_unless_present = "no_pretrain")]
+    init: Option<PathBuf>,
+    /// Ablation: start from fresh actors of the online stage's architecture instead.
+    #[arg(long, conflicts_with = "init")]
+    no_pretrain: bool,
     /// Output directory: left/straight/right.rsuw (the kept iteration's actors), dagger.csv
     /// (one row per iteration), config.json and summary.json.
     #[arg(long)]
@@ -98,13 +101,18 @@ eval_success_rate,eval_collisions,eval_off_road,eval_timeouts,rollout_s,fit_s,ev
 fn run_dagger_stage(
     cfg: &trainer::dagger::DaggerConfig,
     online: &OnlineConfig,
-    init: &Path,
+    init: Option<&Path>,
     out: &Path,
     seed: u64,
 ) -> anyhow::Result<(serde_json::Value, [weights::WeightFile; 3])> {
     let started = Instant::now();
-    let files = runtime::policy::read_dir(init)
-        .map_err(|e| anyhow::anyhow!("--init {}: {e}", init.display()))?;
+    let files = match init {
+        Some(dir) => Some(
+            runtime::policy::read_dir(dir)
+                .map_err(|e| anyhow::anyhow!("--init {}: {e}", dir.display()))?,
+        ),
+        None => None,
+    };
     let (setups, warnings) = trainer::online::load_maps(online)?;
     for w in &warnings {
         eprintln!("warning: {w}");
@@ -118,7 +126,7 @@ fn run_dagger_stage(
     let mut csv = String::from(DAGGER_COLUMNS);
     csv.push('\n');
     let total = cfg.iterations;
-    let result = trainer::dagger::run(cfg, &online.mappo, &setups, &files, seed, |r| {
+    let result = trainer::dagger::run(cfg, &online.mappo, &setups, files.as_ref(), seed, |r| {
         eprintln!(
             "dagger [{}/{total}] β {:.2} · {} CAV · {} rows · loss {:.4} (held out {:.4}) · rollouts {:.0} % · \
              alone {:.1} % ({} coll, {} off, {} timeout) · {:.0} s",
@@ -162,7 +170,7 @@ fn run_dagger_stage(
     let summary = serde_json::json!({
         "command": "dagger",
         "seed": seed,
-        "init": init.display().to_string(),
+        "init": init.map(|p| p.display().to_string()),
         "iterations": result.rows.len(),
         "kept_iteration": result.kept,
         "initial_eval_success_rate": result.initial_eval_success_rate,
@@ -189,7 +197,7 @@ fn run_dagger(a: &DaggerArgs) -> anyhow::Result<serde_json::Value> {
         );
     }
     validate_online(&cfg.online)?;
-    Ok(run_dagger_stage(&cfg.dagger, &cfg.online, &a.init, &a.out, a.seed)?.0)
+    Ok(run_dagger_stage(&cfg.dagger, &cfg.online, a.init.as_deref(), &a.out, a.seed)?.0)
 }
 
 #[derive(clap::Args)]
@@ -1159,7 +1167,8 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
     // 3. DAgger, when switched on, from the offline actors.
     let (dagger, online_init) = if cfg.dagger.iterations > 0 {
         let dir = a.out.join("dagger");
-        let (summary, _) = run_dagger_stage(&cfg.dagger, &cfg.online, &offline_dir, &dir, a.seed)?;
+        let (summary, _) =
+            run_dagger_stage(&cfg.dagger, &cfg.online, Some(&offline_dir), &dir, a.seed)?;
         (Some(summary), dir)
     } else {
         (None, offline_dir)
