@@ -30,16 +30,16 @@ import onnx
 import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
-# --- Observation layout (runtime/src/obs.rs, version 1) ------------------------------------------
+# --- Observation layout (runtime/src/obs.rs, version 2) ------------------------------------------
 
-OBS_DIM = 123
-CORE = range(0, 12)
-VEH_AT, VEH_DIM, K_VEH = 12, 10, 8
-PED_AT, PED_DIM, P_PED = 92, 6, 4
-ROLE = range(116, 119)
-CTX = range(119, 123)
+OBS_DIM = 182
+CORE = range(0, 15)
+VEH_AT, VEH_DIM, K_VEH = 15, 17, 8
+PED_AT, PED_DIM, P_PED = 151, 6, 4
+ROLE = range(175, 178)
+CTX = range(178, 182)
 EGO_INDICES = [*CORE, *ROLE, *CTX]  # ego token = o_core ‖ o_role ‖ o_ctx
-EGO_DIM = len(EGO_INDICES)  # 19
+EGO_DIM = len(EGO_INDICES)  # 22
 PRESENT_INDICES = [VEH_AT + VEH_DIM * k for k in range(K_VEH)] + [PED_AT + PED_DIM * p for p in range(P_PED)]
 N_TOKENS = 1 + K_VEH + P_PED  # 13
 MASK_NEG = -1e9  # additive bias of a padding token
@@ -241,7 +241,7 @@ class GraphBuilder:
 
 
 def build_policy_model(wf: WeightFile) -> onnx.ModelProto:
-    """The FORMAT.md forward pass. Input `obs` [B, 123]; output `action` [B, 2].
+    """The FORMAT.md forward pass. Input `obs` [B, 182]; output `action` [B, 2].
 
     The tokens and the mask are derived from `obs` inside the graph (as `rsu forward` does from the
     same flat observation), so both sides take the same input.
@@ -257,7 +257,7 @@ def build_policy_model(wf: WeightFile) -> onnx.ModelProto:
     d, heads = wf.d_model, wf.heads
     if d > 0:
         dh = d // heads
-        # tokens: ego [B, 19], vehicles [B, 8, 10], pedestrians [B, 4, 6]
+        # tokens: ego [B, 22], vehicles [B, 8, 17], pedestrians [B, 4, 6]
         ego = g.op("Gather", ["obs", g.const("ego_indices", EGO_INDICES, np.int64)], axis=1)
         veh = g.op("Slice", ["obs", g.const("veh_start", [VEH_AT], np.int64),
                              g.const("veh_end", [VEH_AT + VEH_DIM * K_VEH], np.int64),

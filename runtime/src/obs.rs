@@ -10,7 +10,7 @@
 //! token (`o_core ‖ o_role ‖ o_ctx`), one token per vehicle slot and one per pedestrian slot, with
 //! a padding mask (the ego token is always present).
 //!
-//! # Layout (version 1)
+//! # Layout (version 2)
 //!
 //! Frames: the *ego frame* has its origin at the CAV's box centre and its x axis along the CAV's
 //! heading (y to its left). The *entry frame* has its origin at the junction centre and its x axis
@@ -32,7 +32,10 @@
 //! | 9 | `dist_to_exit` | arc length to where the route leaves the junction; negative once out | m | / 50 |
 //! | 10 | `junction_occupancy` | other road users inside the junction area | count | / 4 |
 //! | 11 | `curvature_ahead` | route heading change over the next 10 m | rad | / (π/2) |
-//! | **o_veh**, k = 0…7, nearest first, at `12 + 10k` | | | | |
+//! | 12 | `lead_present` | 1 if a vehicle is ahead on the ego's route within 100 m (below) | – | – |
+//! | 13 | `lead_gap` | bumper-to-bumper gap to it along the route (0 if none) | m | / 50 |
+//! | 14 | `lead_rel_speed` | its speed along the route minus the ego's (0 if none) | m/s | / 15 |
+//! | **o_veh**, k = 0…7, nearest first, at `15 + 17k` | | | | |
 //! | +0 | `present` | 1 if the slot holds a vehicle, else 0 | – | – |
 //! | +1 | `rel_x` | position, ego frame | m | / 50 |
 //! | +2 | `rel_y` | position, ego frame | m | / 50 |
@@ -43,7 +46,14 @@
 //! | +7 | `length` | box length | m | / 5 |
 //! | +8 | `width` | box width | m | / 2.5 |
 //! | +9 | `is_cav` | 1 if a CAV report names this object | – | – |
-//! | **o_ped**, p = 0…3, nearest first, at `92 + 6p` | | | | |
+//! | +10 | `conflict` | 1 if a route it may be on meets the ego's route ahead of both (below) | – | – |
+//! | +11 | `has_priority` | 1 if there the ego must give way to it | – | – |
+//! | +12 | `gives_way` | 1 if there it must give way to the ego | – | – |
+//! | +13 | `merge` | 1 if the two routes merge into one exit lane rather than cross | – | – |
+//! | +14 | `ego_to_conflict` | ego's arc length to where the conflict starts; negative inside | m | / 50 |
+//! | +15 | `other_to_conflict` | its arc length to where the conflict starts on its route | m | / 50 |
+//! | +16 | `other_eta` | its time to the conflict at its speed (0 once in it), at most 10 s | s | / 5 |
+//! | **o_ped**, p = 0…3, nearest first, at `151 + 6p` | | | | |
 //! | +0 | `present` | 1 if the slot holds a pedestrian | – | – |
 //! | +1 | `distance` | distance from the ego centre | m | / 30 |
 //! | +2 | `bearing_sin` | sin of its bearing in the ego frame | – | – |
@@ -51,12 +61,27 @@
 //! | +4 | `speed` | walking speed | m/s | / 2 |
 //! | +5 | `closing_speed` | rate at which the distance shrinks (relative velocity) | m/s | / 2 |
 //! | **o_role** | | | | |
-//! | 116–118 | `left`, `straight`, `right` | one-hot of the CAV's role | – | – |
+//! | 175–177 | `left`, `straight`, `right` | one-hot of the CAV's role | – | – |
 //! | **o_ctx** | | | | |
-//! | 119 | `cav_count` | CAVs in the frame | count | / 8 |
-//! | 120 | `road_users` | objects in the frame | count | / 64 |
-//! | 121 | `junction_radius` | radius covering the junction area | m | / 30 |
-//! | 122 | `approaches` | roads meeting at the junction | count | / 4 |
+//! | 178 | `cav_count` | CAVs in the frame | count | / 8 |
+//! | 179 | `road_users` | objects in the frame | count | / 64 |
+//! | 180 | `junction_radius` | radius covering the junction area | m | / 30 |
+//! | 181 | `approaches` | roads meeting at the junction | count | / 4 |
+//!
+//! **The leader** (12–14) is the nearest vehicle ahead in the ego's lane: its centre within
+//! 1.6 m of the ego route's centre line, ahead of the ego along it, heading within 0.6 rad of the
+//! line's. The vehicle slots hold it too, but at whichever slot its distance gives, among the
+//! oncoming and crossing traffic; these three keep car following in fixed places.
+//!
+//! **Right of way** (+10 … +16) comes from the map's conflict table
+//! ([`JunctionGeometry::conflict`]): where the ego's route and another's meet, and who gives way
+//! there by the map's rules. The route a vehicle drives is its V2I report's if it is a CAV;
+//! otherwise every route whose centre line is within 1.2 m of it (1.6 m inside the junction, where
+//! the paths fan out) and within 0.6 rad of its heading, without turns it is too fast to take (the
+//! safety filter's test, [`crate::safety::TURN_LAT_ACCEL_MPS2`]), at most three, nearest first.
+//! A conflict counts while neither has passed its end; of several, the one the vehicle reaches
+//! first. A vehicle on no route, or one whose route does not meet the ego's, has all seven at 0, as
+//! on a map without a conflict table.
 //!
 //! "Vehicles" are all objects that are not pedestrians (cars, trucks and buses, bicycles, and
 //! unknown detections, which are treated as vehicle-sized obstacles). The map enters `o_ctx` through
@@ -80,7 +105,7 @@
 
 use core::fmt;
 
-use crate::geometry::{wrap_angle, JunctionGeometry};
+use crate::geometry::{wrap_angle, JunctionGeometry, RoutePath};
 use crate::wire::{BevFrame, BevObject, ObjectClass, MAX_CAVS, MAX_OBJECTS};
 
 /// Vehicle slots (K nearest vehicles).
@@ -88,9 +113,9 @@ pub const K_VEH: usize = 8;
 /// Pedestrian slots (P nearest pedestrians).
 pub const P_PED: usize = 4;
 /// Length of `o_core`.
-pub const CORE_DIM: usize = 12;
+pub const CORE_DIM: usize = 15;
 /// Features per vehicle slot.
-pub const VEH_DIM: usize = 10;
+pub const VEH_DIM: usize = 17;
 /// Features per pedestrian slot.
 pub const PED_DIM: usize = 6;
 /// Length of `o_role`.
@@ -112,7 +137,7 @@ pub const EGO_DIM: usize = CORE_DIM + ROLE_DIM + CTX_DIM;
 /// Tokens: ego, vehicles, pedestrians.
 pub const N_TOKENS: usize = 1 + K_VEH + P_PED;
 /// The layout version.
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 
 /// Every normalised slot is clipped to `[-CLIP, CLIP]`.
 pub const CLIP: f32 = 5.0;
@@ -122,19 +147,43 @@ const PED_D_NORM: f32 = 30.0;
 const PED_V_NORM: f32 = 2.0;
 const STEER_NORM: f32 = 0.6;
 const LOOKAHEAD_M: f32 = 10.0;
+/// A vehicle drives a route whose centre line is within this before the junction, m ...
+const MATCH_M: f32 = crate::safety::ROUTE_MATCH_M;
+/// ... or within this inside the junction, where paths fan out, m ...
+const MATCH_IN_JUNCTION_M: f32 = 1.6;
+/// ... and whose heading is within this of its own, rad.
+const MATCH_RAD: f32 = crate::safety::ROUTE_MATCH_RAD;
+/// Most routes considered per vehicle.
+const MAX_MATCHES: usize = 3;
+/// A leader is within this of the ego route's centre line, m ...
+const LEAD_LATERAL_M: f32 = 1.6;
+/// ... and at most this far ahead, m (centre to centre, along the route).
+const LEAD_RANGE_M: f32 = 100.0;
+/// The time to a conflict is capped at this, s ...
+const ETA_CAP_S: f32 = 10.0;
+/// ... and normalised by this.
+const ETA_NORM_S: f32 = 5.0;
 
 /// The layout, as text: its version and every slot's name in order. Its hash is
 /// [`LAYOUT_HASH`]; change a slot and both change.
-pub const LAYOUT_DESCRIPTION: &str = "rsu-obs v1;\
+pub const LAYOUT_DESCRIPTION: &str = "rsu-obs v2;\
 core:speed,pos_x,pos_y,heading_sin,heading_cos,heading_err_sin,cross_track,steering,\
-dist_to_junction,dist_to_exit,junction_occupancy,curvature_ahead;\
-veh[8]:present,rel_x,rel_y,rel_vx,rel_vy,rel_heading_sin,rel_heading_cos,length,width,is_cav;\
+dist_to_junction,dist_to_exit,junction_occupancy,curvature_ahead,lead_present,lead_gap,lead_rel_speed;\
+veh[8]:present,rel_x,rel_y,rel_vx,rel_vy,rel_heading_sin,rel_heading_cos,length,width,is_cav,\
+conflict,has_priority,gives_way,merge,ego_to_conflict,other_to_conflict,other_eta;\
 ped[4]:present,distance,bearing_sin,bearing_cos,speed,closing_speed;\
 role:left,straight,right;\
 ctx:cav_count,road_users,junction_radius,approaches";
 
 /// 64-bit FNV-1a hash of [`LAYOUT_DESCRIPTION`].
 pub const LAYOUT_HASH: u64 = fnv1a(LAYOUT_DESCRIPTION.as_bytes());
+
+/// Layout version 1's hash (no right-of-way features): weight files trained on it are refused with
+/// a message that names it.
+pub const LAYOUT_HASH_V1: u64 = 0x6cfd_3165_c268_93ff;
+
+/// The layouts this project has had, as `(version, hash)`, oldest first; the last is this one.
+pub const KNOWN_LAYOUTS: [(u32, u64); 2] = [(1, LAYOUT_HASH_V1), (LAYOUT_VERSION, LAYOUT_HASH)];
 
 /// 64-bit FNV-1a hash.
 pub const fn fnv1a(bytes: &[u8]) -> u64 {
@@ -523,10 +572,12 @@ fn clip(x: f32) -> f32 {
     x.clamp(-CLIP, CLIP)
 }
 
-/// Keeps the `N` smallest keys seen, sorted ascending; ties keep the earlier index.
+/// Keeps the `N` smallest keys seen, sorted ascending, each with an index and a value; ties keep
+/// the earlier offer.
 struct Nearest<const N: usize> {
     d2: [f32; N],
     idx: [u8; N],
+    extra: [f32; N],
     len: usize,
 }
 
@@ -535,11 +586,16 @@ impl<const N: usize> Nearest<N> {
         Nearest {
             d2: [f32::INFINITY; N],
             idx: [0; N],
+            extra: [0.0; N],
             len: 0,
         }
     }
 
     fn offer(&mut self, d2: f32, idx: u8) {
+        self.offer_at(d2, idx, 0.0);
+    }
+
+    fn offer_at(&mut self, d2: f32, idx: u8, extra: f32) {
         if self.len == N && d2 >= self.d2[N - 1] {
             return;
         }
@@ -550,10 +606,12 @@ impl<const N: usize> Nearest<N> {
         while at > 0 && self.d2[at - 1] > d2 {
             self.d2[at] = self.d2[at - 1];
             self.idx[at] = self.idx[at - 1];
+            self.extra[at] = self.extra[at - 1];
             at -= 1;
         }
         self.d2[at] = d2;
         self.idx[at] = idx;
+        self.extra[at] = extra;
     }
 
     fn indices(&self) -> &[u8] {
@@ -610,6 +668,7 @@ pub fn build(
 
     // o_core
     let proj = route.project([ego.x, ego.y]);
+    let ego_route = map.route_index(report.route_entry, report.route_exit);
     let c = map.centre();
     let entry_h = route.entry_heading();
     let (sin_a, cos_a) = entry_h.sin_cos();
@@ -638,6 +697,11 @@ pub fn build(
     v[9] = (route.s_exit() - proj.s) / D_NORM;
     v[10] = occupancy as f32 / 4.0;
     v[11] = ahead / core::f32::consts::FRAC_PI_2;
+    if let Some((gap, rel_speed)) = leader(objects, ego_i, route, proj.s) {
+        v[12] = 1.0;
+        v[13] = gap / D_NORM;
+        v[14] = rel_speed / V_NORM;
+    }
 
     // o_veh and o_ped: nearest first.
     let mut veh = Nearest::<K_VEH>::new();
@@ -670,6 +734,9 @@ pub fn build(
         s[7] = o.length / 5.0;
         s[8] = o.width / 2.5;
         s[9] = if is_cav { 1.0 } else { 0.0 };
+        if let Some(ego_route) = ego_route {
+            right_of_way(f, o, (ego_route, proj.s), map, &mut s[10..17]);
+        }
     }
     for (p, &i) in ped.indices().iter().enumerate() {
         let o = &objects[i as usize];
@@ -703,11 +770,130 @@ pub fn build(
     Ok(())
 }
 
+/// The nearest vehicle ahead of the ego (object `ego_i`, at arc length `s_e` of its route) in
+/// its lane, as (bumper-to-bumper gap, speed along the route minus the ego's); see the module's
+/// "The leader".
+fn leader(objects: &[BevObject], ego_i: usize, route: &RoutePath, s_e: f32) -> Option<(f32, f32)> {
+    let ego = &objects[ego_i];
+    let ego_along = ego.vx * ego.heading.cos() + ego.vy * ego.heading.sin();
+    let mut best: Option<(f32, f32, f32)> = None;
+    for (i, o) in objects.iter().enumerate() {
+        if i == ego_i
+            || o.class() == Some(ObjectClass::Pedestrian)
+            || !route.may_be_within([o.x, o.y], LEAD_LATERAL_M)
+        {
+            continue;
+        }
+        let q = route.project([o.x, o.y]);
+        let ahead = q.s - s_e;
+        if q.lateral.abs() > LEAD_LATERAL_M
+            || ahead <= 0.0
+            || ahead > LEAD_RANGE_M
+            || wrap_angle(o.heading - q.heading).abs() > MATCH_RAD
+            || best.is_some_and(|b| ahead >= b.0)
+        {
+            continue;
+        }
+        let along = o.vx * q.heading.cos() + o.vy * q.heading.sin();
+        let gap = ahead - (ego.length + o.length) / 2.0;
+        best = Some((ahead, gap, along - ego_along));
+    }
+    best.map(|b| (b.1, b.2))
+}
+
+/// The routes vehicle `o` may be on, as `(route index, arc length on it)`, nearest first: its
+/// CAV report's route, or the routes it matches (see the module's "Right of way").
+fn routes_of(f: &BevFrame, o: &BevObject, map: &impl JunctionGeometry) -> Nearest<MAX_MATCHES> {
+    let mut found = Nearest::<MAX_MATCHES>::new();
+    let p = [o.x, o.y];
+    if let Some(r) = f.cavs().iter().find(|r| r.object_id == o.id) {
+        if let Some((k, route)) = map
+            .route_index(r.route_entry, r.route_exit)
+            .and_then(|k| Some((k, map.route_by_index(k)?)))
+        {
+            found.offer_at(0.0, k as u8, route.project(p).s);
+        }
+        return found;
+    }
+    let v = o.speed();
+    for k in 0..map.route_count().min(u8::MAX as usize) {
+        let Some(route) = map.route_by_index(k) else {
+            continue;
+        };
+        if !route.may_be_within(p, MATCH_IN_JUNCTION_M) {
+            continue;
+        }
+        let q = route.project(p);
+        let tol = if q.s >= route.s_entry() {
+            MATCH_IN_JUNCTION_M
+        } else {
+            MATCH_M
+        };
+        if q.lateral.abs() > tol
+            || wrap_angle(o.heading - q.heading).abs() > MATCH_RAD
+            || q.s >= route.length()
+        {
+            continue;
+        }
+        // Too fast to brake to the turn's speed by the entry: not turning (the filter's test).
+        let kmax = route.max_curvature();
+        let to_entry = (route.s_entry() - q.s - o.length / 2.0).max(0.0);
+        if kmax > 0.0
+            && v * v
+                > crate::safety::TURN_LAT_ACCEL_MPS2 / kmax
+                    + 2.0 * crate::safety::TURN_DECEL_MPS2 * to_entry
+                    + crate::safety::TURN_SPEED_SLACK
+        {
+            continue;
+        }
+        found.offer_at(q.lateral.abs(), k as u8, q.s);
+    }
+    found
+}
+
+/// Writes slot features +10 … +16 (the module's "Right of way") for vehicle `o` against the ego on
+/// route `ego.0` at arc length `ego.1`.
+fn right_of_way(
+    f: &BevFrame,
+    o: &BevObject,
+    (ego_route, s_e): (usize, f32),
+    map: &impl JunctionGeometry,
+    out: &mut [f32],
+) {
+    let routes = routes_of(f, o, map);
+    let mut best: Option<(f32, crate::geometry::RouteConflict, f32)> = None;
+    for (i, &k) in routes.indices().iter().enumerate() {
+        let s_o = routes.extra[i];
+        let Some(c) = map.conflict(ego_route, usize::from(k)) else {
+            continue;
+        };
+        if s_e > c.a_span[1] || s_o > c.b_span[1] {
+            continue;
+        }
+        let to = c.b_span[0] - s_o;
+        if best.map_or(true, |b| to < b.0) {
+            best = Some((to, c, s_o));
+        }
+    }
+    let Some((to, c, _)) = best else {
+        return;
+    };
+    let flag = |b: bool| if b { 1.0 } else { 0.0 };
+    out[0] = 1.0;
+    out[1] = flag(c.a_yields);
+    out[2] = flag(c.b_yields);
+    out[3] = flag(c.merge);
+    out[4] = (c.a_span[0] - s_e) / D_NORM;
+    out[5] = to / D_NORM;
+    out[6] = (to.max(0.0) / o.speed().max(0.1)).min(ETA_CAP_S) / ETA_NORM_S;
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::synthetic;
     use crate::wire::CavReport;
+    use weights::Role;
 
     #[test]
     fn layout_description_names_every_slot_once() {
@@ -722,7 +908,9 @@ mod tests {
         }
         assert_eq!(count, OBS_DIM);
         assert_eq!(EGO_DIM + K_VEH * VEH_DIM + P_PED * PED_DIM, OBS_DIM);
-        assert_eq!((PED_AT, ROLE_AT, CTX_AT, OBS_DIM), (92, 116, 119, 123));
+        assert_eq!((PED_AT, ROLE_AT, CTX_AT, OBS_DIM), (151, 175, 178, 182));
+        assert_eq!(KNOWN_LAYOUTS.last(), Some(&(LAYOUT_VERSION, LAYOUT_HASH)));
+        assert!(KNOWN_LAYOUTS.iter().filter(|l| l.1 == LAYOUT_HASH).count() == 1);
         assert_eq!(LAYOUT_HASH, fnv1a(LAYOUT_DESCRIPTION.as_bytes()));
         assert_ne!(LAYOUT_HASH, fnv1a(b"rsu-obs v0"));
     }
@@ -812,6 +1000,10 @@ mod tests {
         );
         assert!(o.values[9] > o.values[8]);
         assert!(close(o.values[11], 0.0), "straight route");
+        // The standing car ahead is the leader: 10 m centre to centre, two half lengths less.
+        assert_eq!(o.values[12], 1.0);
+        assert!(close(o.values[13], (10.0 - 4.5) / 50.0), "{}", o.values[13]);
+        assert!(close(o.values[14], -7.5 / 15.0), "{}", o.values[14]);
         let v0 = o.veh(0);
         assert_eq!(v0[0], 1.0);
         assert!(close(v0[1], 10.0 / 50.0) && close(v0[2], 0.0));
@@ -830,6 +1022,187 @@ mod tests {
         let t = o.tokens();
         assert_eq!(t.ego[CORE_DIM + 1], 1.0);
         assert_eq!(t.veh[0], <[f32; VEH_DIM]>::try_from(o.veh(0)).unwrap());
+    }
+
+    /// A car on route `(entry, exit)` of the synthetic junction, `before` m before its entry.
+    fn on_route(
+        map: &crate::geometry::RouteMap,
+        id: u32,
+        (entry, exit): (u8, u8),
+        before: f32,
+        speed: f32,
+    ) -> (BevObject, f32) {
+        let route = map.route(entry, exit).unwrap();
+        let s = route.s_entry() - before;
+        let (p, h) = route.point_at(s);
+        let car = BevObject {
+            id,
+            class: ObjectClass::Car as u8,
+            x: p[0],
+            y: p[1],
+            heading: h,
+            vx: speed * h.cos(),
+            vy: speed * h.sin(),
+            length: 4.5,
+            width: 1.8,
+            quality: 1.0,
+            ..BevObject::EMPTY
+        };
+        (car, s)
+    }
+
+    #[test]
+    fn right_of_way_features_come_from_the_maps_conflict_table() {
+        let map = synthetic::cross_map();
+        let idx = |e, x| map.route_index(e, x).unwrap();
+        // Ego: from the minor north arm (1) straight on, 10 m before the junction. A car on the
+        // major east arm (0) going straight, 15 m before it at 10 m/s; a car behind the ego on its
+        // own route; a car on the major west arm (2) that will turn right into the ego's exit.
+        let (ego, s_e) = on_route(&map, 1, (1, 3), 10.0, 5.0);
+        let (major, s_o) = on_route(&map, 2, (0, 2), 15.0, 10.0);
+        let (behind, _) = on_route(&map, 3, (1, 3), 25.0, 5.0);
+        let (merging, s_m) = on_route(&map, 4, (2, 3), 20.0, 4.0);
+        let mut f = BevFrame::EMPTY;
+        for o in [ego, major, behind, merging] {
+            f.push_object(o).unwrap();
+        }
+        f.push_cav(CavReport {
+            cav_id: 7,
+            object_id: 1,
+            route_entry: 1,
+            route_exit: 3,
+            role: Role::Straight as u8,
+            ..CavReport::EMPTY
+        })
+        .unwrap();
+        let valid = validate_frame(&f).unwrap();
+        let mut o = Observation::ZERO;
+        build(&valid, 0, &map, &mut o).unwrap();
+        let slot = |id: u32| {
+            (0..K_VEH)
+                .map(|k| o.veh(k))
+                .find(|v| {
+                    let other = f.objects().iter().find(|b| b.id == id).unwrap();
+                    let (dx, dy) = (other.x - ego.x, other.y - ego.y);
+                    let (sn, cs) = ego.heading.sin_cos();
+                    v[0] == 1.0 && (v[1] - (cs * dx + sn * dy) / 50.0).abs() < 1e-5
+                })
+                .unwrap()
+                .to_vec()
+        };
+        let close = |a: f32, b: f32| (a - b).abs() < 1e-5;
+        let c = map.conflict(idx(1, 3), idx(0, 2)).unwrap();
+        let m = slot(2);
+        assert_eq!(
+            &m[10..14],
+            &[1.0, 1.0, 0.0, 0.0],
+            "the ego gives way: {m:?}"
+        );
+        assert!(close(m[14], (c.a_span[0] - s_e) / 50.0), "{m:?}");
+        assert!(close(m[15], (c.b_span[0] - s_o) / 50.0), "{m:?}");
+        assert!(close(m[16], (c.b_span[0] - s_o) / 10.0 / 5.0), "{m:?}");
+        // The same route: no conflict. Behind the ego, it is no leader; crossing, neither is
+        // the major-road car.
+        assert_eq!(&slot(3)[10..], &[0.0; 7]);
+        assert_eq!(&o.values[12..15], &[0.0; 3]);
+        // A car on the west arm's lane, before the junction, may go any of three ways: the
+        // conflict it reaches first counts (here a crossing, not the merge of its right turn).
+        let mm = slot(4);
+        let first = [(2, 0), (2, 1), (2, 3)]
+            .into_iter()
+            .map(|r| {
+                let c = map.conflict(idx(1, 3), idx(r.0, r.1)).unwrap();
+                (c.b_span[0] - s_m, c)
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .unwrap();
+        assert!(!first.1.merge && first.1.a_yields);
+        assert_eq!(&mm[10..14], &[1.0, 1.0, 0.0, 0.0], "{mm:?}");
+        assert!(close(mm[15], first.0 / 50.0), "{mm:?}");
+        // Inside the junction on its right turn, only the merge is left.
+        let mut g = f;
+        let turn = map.route(2, 3).unwrap();
+        let cm = map.conflict(idx(1, 3), idx(2, 3)).unwrap();
+        let (p, h) = turn.point_at(cm.b_span[0] - 1.0);
+        (g.objects[3].x, g.objects[3].y, g.objects[3].heading) = (p[0], p[1], h);
+        assert!(cm.merge);
+        let valid = validate_frame(&g).unwrap();
+        let mut o3 = Observation::ZERO;
+        build(&valid, 0, &map, &mut o3).unwrap();
+        let k = (0..K_VEH)
+            .find(|&k| (o3.veh(k)[15] - 1.0 / 50.0).abs() < 1e-4)
+            .unwrap_or_else(|| {
+                panic!(
+                    "{:?}",
+                    (0..K_VEH)
+                        .map(|k| o3.veh(k)[10..].to_vec())
+                        .collect::<Vec<_>>()
+                )
+            });
+        assert_eq!(&o3.veh(k)[10..14], &[1.0, 1.0, 0.0, 1.0]);
+
+        // Seen from the major-road car as a CAV: the ego now gives way to it.
+        let mut g = f;
+        g.push_cav(CavReport {
+            cav_id: 8,
+            object_id: 2,
+            route_entry: 0,
+            route_exit: 2,
+            role: Role::Straight as u8,
+            ..CavReport::EMPTY
+        })
+        .unwrap();
+        let valid = validate_frame(&g).unwrap();
+        let mut o2 = Observation::ZERO;
+        build(&valid, 1, &map, &mut o2).unwrap();
+        let k = (0..K_VEH).find(|&k| o2.veh(k)[9] == 1.0).unwrap();
+        assert_eq!(&o2.veh(k)[10..14], &[1.0, 0.0, 1.0, 0.0]);
+
+        // Once the major-road car is past the conflict, it no longer counts; turned away from its
+        // route, it matches none.
+        let mut past = f;
+        past.object_count = 3; // without the car of the west arm
+        let route = map.route(0, 2).unwrap();
+        let (p, h) = route.point_at(c.b_span[1] + 1.0);
+        (
+            past.objects[1].x,
+            past.objects[1].y,
+            past.objects[1].heading,
+        ) = (p[0], p[1], h);
+        let mut turned = f;
+        turned.object_count = 3;
+        turned.objects[1].heading += 1.0;
+        for g in [past, turned] {
+            let valid = validate_frame(&g).unwrap();
+            build(&valid, 0, &map, &mut o).unwrap();
+            assert!(
+                (0..K_VEH).all(|k| o.veh(k)[10..] == [0.0; 7]),
+                "{:?}",
+                o.veh(0)
+            );
+        }
+        // A map without a conflict table gives zeros.
+        struct NoTable(crate::geometry::RouteMap);
+        impl JunctionGeometry for NoTable {
+            fn centre(&self) -> [f32; 2] {
+                self.0.centre()
+            }
+            fn radius(&self) -> f32 {
+                self.0.radius()
+            }
+            fn approach_count(&self) -> u32 {
+                self.0.approach_count()
+            }
+            fn contains(&self, p: [f32; 2]) -> bool {
+                self.0.contains(p)
+            }
+            fn route(&self, e: u8, x: u8) -> Option<&crate::geometry::RoutePath> {
+                self.0.route(e, x)
+            }
+        }
+        let valid = validate_frame(&f).unwrap();
+        build(&valid, 0, &NoTable(map.clone()), &mut o).unwrap();
+        assert!((0..K_VEH).all(|k| o.veh(k)[10..] == [0.0; 7]));
     }
 
     #[test]

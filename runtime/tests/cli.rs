@@ -62,7 +62,7 @@ fn random_weights_writes_three_valid_seeded_files() {
         assert!(out.contains(&format!("role           {role}")), "{out}");
         assert!(
             out.contains("trunk.0.weight")
-                && out.contains("[256, 123]")
+                && out.contains(&format!("[256, {}]", runtime::obs::OBS_DIM))
                 && out.contains("attn.out.bias")
         );
         assert!(err.is_empty());
@@ -171,6 +171,15 @@ fn inspect_names_the_problem_of_each_kind_of_bad_file() {
                 b
             }),
             "observation layout hash",
+        ),
+        (
+            "layout v1",
+            reseal({
+                let mut b = good.clone();
+                b[24..32].copy_from_slice(&runtime::obs::LAYOUT_HASH_V1.to_le_bytes());
+                b
+            }),
+            "trained on observation layout v1 (hash 6cfd3165c26893ff)",
         ),
         (
             "dims",
@@ -301,7 +310,7 @@ fn forward_runs_raw_observations_and_refuses_bad_input() {
     let dir = weights_dir("forward");
     let obs = dir.join("obs.f32");
     let out = dir.join("act.f32");
-    let rows: Vec<u8> = (0..5 * 123)
+    let rows: Vec<u8> = (0..5 * runtime::obs::OBS_DIM)
         .flat_map(|i| ((i % 7) as f32 * 0.1).to_le_bytes())
         .collect();
     std::fs::write(&obs, &rows).unwrap();

@@ -64,8 +64,8 @@ enum Command {
     },
     /// Time observation + policy ticks for N CAVs on a synthetic busy frame.
     Bench(BenchArgs),
-    /// Run one policy on raw observations: IN holds rows of 123 little-endian f32, OUT gets rows
-    /// of 2 (acceleration, steering rate).
+    /// Run one policy on raw observations: IN holds rows of 182 little-endian f32 (the
+    /// observation layout, v2), OUT gets rows of 2 (acceleration, steering rate).
     Forward {
         /// The .rsuw file.
         #[arg(long)]
@@ -198,8 +198,13 @@ fn random_weights(
 fn inspect(path: &Path) -> Result<(), String> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let expect = policy::expectations();
-    let table =
-        WeightFile::table(&bytes, &expect).map_err(|e| format!("{}: {e}", path.display()))?;
+    let table = WeightFile::table(&bytes, &expect).map_err(|e| match e {
+        // Named by the runtime, which knows the older layouts.
+        weights::WeightsError::LayoutHashMismatch { .. } => {
+            format!("{}: {}", path.display(), policy::PolicyError::from(e))
+        }
+        e => format!("{}: {e}", path.display()),
+    })?;
     let h = WeightFile::parse_header(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
     println!(
         "file           {} ({} bytes, format v{})",
@@ -209,8 +214,9 @@ fn inspect(path: &Path) -> Result<(), String> {
     );
     println!("role           {}", h.role);
     println!(
-        "layout hash    {:016x} (runtime: {:016x}, matches)",
-        h.layout_hash, expect.layout_hash
+        "layout hash    {:016x} (observation layout v{}: the runtime's)",
+        h.layout_hash,
+        runtime::obs::LAYOUT_VERSION
     );
     println!(
         "observation    {} flat; tokens: ego {}, {} vehicles × {}, {} pedestrians × {}",

@@ -207,6 +207,22 @@ pub enum PolicyError {
 impl fmt::Display for PolicyError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match *self {
+            PolicyError::Weights(WeightsError::LayoutHashMismatch { file, reader }) => {
+                match crate::obs::KNOWN_LAYOUTS.iter().find(|l| l.1 == file) {
+                    Some(&(version, _)) => write!(
+                        f,
+                        "weight file: trained on observation layout v{version} (hash {file:016x}); \
+                         this runtime builds v{} (hash {reader:016x}): retrain with rsu-train all, \
+                         or use this version's weights/default",
+                        crate::obs::LAYOUT_VERSION
+                    ),
+                    None => write!(
+                        f,
+                        "weight file: {}",
+                        WeightsError::LayoutHashMismatch { file, reader }
+                    ),
+                }
+            }
             PolicyError::Weights(e) => write!(f, "weight file: {e}"),
             PolicyError::BatchTooLarge { batch } => {
                 write!(f, "batch of {batch} observations, at most {MAX_CAVS}")

@@ -225,6 +225,17 @@ fn misuse_and_bad_files_give_errors() {
         ),
         "{e}"
     );
+    assert!(e.to_string().contains("trained on another layout"), "{e}");
+    // A file of layout v1 is named as such, with what to do.
+    let mut v1 = random_weights(Role::Left, 1, &Architecture::default());
+    v1.header.layout_hash = crate::obs::LAYOUT_HASH_V1;
+    let e = Policy::new(&v1).unwrap_err().to_string();
+    assert!(
+        e.contains("layout v1 (hash 6cfd3165c26893ff)")
+            && e.contains(&format!("builds v{}", crate::obs::LAYOUT_VERSION))
+            && e.contains("retrain"),
+        "{e}"
+    );
     let mut nan = random_weights(Role::Left, 1, &Architecture::default());
     nan.tensors[2].data[5] = f32::NAN;
     assert!(matches!(
