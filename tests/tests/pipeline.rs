@@ -10,6 +10,7 @@ const TINY: &str = r#"{
   "recordings": 2,
   "minutes": 3,
   "offline": {"cql": {"steps": 20, "batch": 64, "hidden": [32, 32], "log_every": 10, "bc_warmup": 5}},
+  "dagger": {"iterations": 1, "episodes": 2, "epochs": 0.2, "minibatch": 64, "eval_episodes": 1},
   "online": {"mappo": {"episodes": 8, "envs": 4, "critic_hidden": [32, 32], "d_model": 8,
                        "heads": 2, "minibatch": 128, "maps": ["cross4"], "eval_every": 0,
                        "checkpoint_every": 0, "critic_warmup_updates": 1}},
@@ -79,7 +80,7 @@ fn the_whole_pipeline_makes_a_policy_that_rsu_serve_runs() {
             .unwrap();
     assert_eq!(used["cql"]["steps"], 20, "{}", used["cql"]);
     assert_eq!(used["cql"]["snapshot_every"], 1000, "{}", used["cql"]);
-    for stage in ["data", "offline", "online"] {
+    for stage in ["data", "offline", "dagger", "online"] {
         assert!(out.join(stage).is_dir(), "{stage}/ written");
     }
     // The runtime service runs the exported policy: episodes through `rsu serve`.

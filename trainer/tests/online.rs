@@ -241,10 +241,12 @@ fn model_selection_returns_the_best_scored_actors() {
     // Scored with the filter, as re-scored below (the score without it is the same code with
     // `safety` false).
     cfg.mappo.select_filter = true;
-    // A start that accelerates too little: the deployed CAVs time out. (A steering offset, as the
-    // learning test's, no longer moves the deployed score: the safety filter's lane guard
+    // A start that accelerates too little: the deployed CAVs time out (−0.4 on the pre-squash
+    // bias: 31 % of 32 scored; session 21's weights are still at 28 % after 4 scorings from
+    // −0.6, and are not slowed enough by −0.2 for anything to beat them). (A steering offset, as
+    // the learning test's, no longer moves the deployed score: the safety filter's lane guard
     // corrects it.)
-    let init = offset_start(0, -0.2);
+    let init = offset_start(0, -0.4);
     let mut scores = Vec::new();
     let learner = online::run(&cfg, Some(&init), 4, |_, r| {
         scores.extend(r.select_score);
@@ -485,14 +487,15 @@ fn eval_on(learner: &trainer::mappo::Learner, cfg: &OnlineConfig, seeds: &[u64])
     (r.iter().map(|x| x.0).sum::<f64>() / n, ok / n)
 }
 
-/// A real learning test: 480 episodes of MAPPO on the trivial scene (cross4, no other road
+/// A real learning test: 960 episodes of MAPPO on the trivial scene (cross4, no other road
 /// user, 1 CAV), from the shipped policy with its steering output offset by [`STEER_OFFSET`]
-/// (which then drives the empty junction only a third to a half of the time), must raise the
-/// deterministic policy's mean return on 32 held-out seeds by at least 5 (a success is worth
-/// +10, leaving the road −20) and its success rate by at least 20 points. Measured at commit
-/// time (session 7 weights, actions over the V2I channel): return −8.17 → 13.03, success 0.28 →
-/// 0.97; on the deployed path (`rsu-train eval`, 100 seeds from 10,001) failures 69 % → 10 %. (With actions applied at once, 160 episodes were enough; the channel's one step of
-/// delay makes the drift slower to unlearn.)
+/// (which then drives the empty junction about half the time), must raise the deterministic
+/// policy's mean return on 32 held-out seeds by at least 5 (a success is worth +10, leaving the
+/// road −20) and its success rate by at least 20 points. Measured with session 21's weights
+/// (layout v2, DAgger): return −2.99 → 12.76, success 0.50 → 1.00. Those weights correct a
+/// small offset by themselves (0.1 and 0.3 left them at 100 %); from 1.2 or 1.5 (44 and 25 %)
+/// 480 episodes did not recover and 1.0 with 480 episodes moved success only 0.69 → 0.78.
+/// (Session 7's weights: 480 episodes at offset 0.1, −8.17 → 13.03, 0.28 → 0.97.)
 #[test]
 fn a_short_run_on_the_trivial_scene_improves_the_return() {
     let init = drifting_start();
@@ -542,6 +545,6 @@ fn offset_start(k: usize, offset: f32) -> [weights::WeightFile; 3] {
     init
 }
 
-const LEARN_EPISODES: usize = 480;
+const LEARN_EPISODES: usize = 960;
 /// The offset on the steering rate's pre-squash output of the learning test's start.
-const STEER_OFFSET: f32 = 0.1;
+const STEER_OFFSET: f32 = 1.1;

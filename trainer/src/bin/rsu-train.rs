@@ -973,8 +973,9 @@ struct AllArgs {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// The training budget: `full` (the default; the budget the shipped weights come from) or
-    /// `quick` (a quarter of the recordings, 3,000 offline steps per role, 960 online
-    /// episodes, 500 evaluation episodes per CAV count: for checks). `--config` is laid over it.
+    /// `quick` (a quarter of the recordings, 3,000 offline steps per role, 4 DAgger iterations
+    /// of 96 episodes, 960 online episodes, 500 evaluation episodes per CAV count: for checks).
+    /// `--config` is laid over it.
     #[arg(long, value_enum, default_value_t = Preset::Full)]
     preset: Preset,
 }
@@ -1008,10 +1009,10 @@ struct AllConfig {
     /// 21 % failures at 1 CAV after 1,000 … 3,000 (cross4, 1,000 seeds, filter on).
     offline: OfflineConfig,
     /// The DAgger stage between the offline and the online one (ours, not the paper's; see
-    /// `trainer::dagger`). Off (`iterations` 0) unless the configuration sets it: in the one
-    /// measurement so far it lowered the shipped policy's failures alone from 22.9 to 13.7 % at
-    /// 1 CAV (with the BEV expert, `"expert": "bev"`), but it has not yet been run from
-    /// offline actors through the whole pipeline.
+    /// `trainer::dagger`): 8 iterations of 192 episodes, 2 epochs each (`iterations` 0 switches
+    /// it off: the ablation). With observation layout v2 it took the pipeline's policy alone
+    /// from 23.0 / 46.5 / 69.1 % failures without it (v1) to 3.5 / 8.6 / 10.4 % at 1 / 2 / 3 CAVs
+    /// (Table I's seeds 1–1,000; README, "Training, DAgger stage").
     dagger: trainer::dagger::DaggerConfig,
     /// The online stage.
     online: OnlineConfig,
@@ -1034,7 +1035,9 @@ impl Default for AllConfig {
                 ..OfflineConfig::default()
             },
             dagger: trainer::dagger::DaggerConfig {
-                iterations: 0,
+                iterations: 8,
+                episodes: 192,
+                epochs: 2.0,
                 ..trainer::dagger::DaggerConfig::default()
             },
             online: OnlineConfig::default(),
@@ -1057,6 +1060,11 @@ impl AllConfig {
                         ..full.offline.cql.clone()
                     },
                     ..full.offline.clone()
+                },
+                dagger: trainer::dagger::DaggerConfig {
+                    iterations: 4,
+                    episodes: 96,
+                    ..full.dagger.clone()
                 },
                 online: OnlineConfig {
                     mappo: trainer::mappo::MappoConfig {
@@ -1329,10 +1337,27 @@ mod tests {
         back.offline.cql.steps = full.offline.cql.steps;
         back.online.mappo.episodes = full.online.mappo.episodes;
         back.eval_episodes = full.eval_episodes;
+        assert_eq!((quick.dagger.iterations, quick.dagger.episodes), (4, 96));
+        back.dagger.iterations = full.dagger.iterations;
+        back.dagger.episodes = full.dagger.episodes;
         assert_eq!(back, full, "nothing else differs");
+    }
+
+    #[test]
+    fn the_shipped_weights_come_from_the_full_presets_defaults() {
+        // `rsu-train all --seed 1` with today's defaults is the run that made weights/default.
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../weights/default/provenance.json"
+        );
+        let p: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        assert_eq!(p["seed"], 1);
+        assert_eq!(p["preset"], "full");
         assert_eq!(
-            full.dagger.iterations, 0,
-            "DAgger is switched on by configuration only"
+            p["config"],
+            serde_json::to_value(AllConfig::default()).unwrap(),
+            "the shipped provenance's configuration is the full preset's"
         );
     }
 }
