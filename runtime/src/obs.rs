@@ -871,7 +871,7 @@ fn right_of_way(
             continue;
         }
         let to = c.b_span[0] - s_o;
-        if best.map_or(true, |b| to < b.0) {
+        if best.is_none_or(|b| to < b.0) {
             best = Some((to, c, s_o));
         }
     }
