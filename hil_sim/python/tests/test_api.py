@@ -62,7 +62,7 @@ def test_spaces_are_the_layout_and_the_deployed_limits():
     assert a.shape == (2,) and a.dtype == np.float32
     assert a.low.tolist() == [-6.0, pytest.approx(-0.6)] and a.high.tolist() == [3.0, pytest.approx(0.6)]
     assert hil_sim.OBS_DIM == hil_sim.CORE_DIM + hil_sim.K_VEH * hil_sim.VEH_DIM + hil_sim.P_PED * hil_sim.PED_DIM + 7
-    assert "rsu-obs v1" in hil_sim.LAYOUT_DESCRIPTION
+    assert "rsu-obs v2" in hil_sim.LAYOUT_DESCRIPTION
 
 
 def test_observations_stay_in_their_box_and_rewards_are_finite():
