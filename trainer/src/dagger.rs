@@ -1,7 +1,7 @@
 //! DAgger (Ross, Gordon & Bagnell 2011): the role actors learn by imitation on the states their
 //! **own** driving visits, labelled by the plant's privileged expert. This is ours, not the
 //! paper's: `rsu-train dagger` runs it alone, and in `rsu-train all` it runs between the offline
-//! and the online stage when its `iterations` are set (off by default there: the ablation).
+//! and the online stage (in both presets; `iterations` 0 switches it off: the ablation).
 //!
 //! Why: behaviour cloning on recorded passes (the offline stage) sees only the recorded drivers'
 //! states. Once the actor drifts from them — closer to the car ahead, later at the stop line —
