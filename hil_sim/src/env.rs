@@ -123,6 +123,23 @@ pub struct Env {
     link: Link,
     time_limit_penalty: bool,
     expert: Option<(Rule, ExpertSensing)>,
+    expert_scratch: ExpertScratch,
+}
+
+/// The expert's per-step buffers, kept across steps so that asking it allocates (almost)
+/// nothing, as the episode runner's.
+#[derive(Clone, Debug, Default)]
+struct ExpertScratch {
+    /// Every perceived road user.
+    objects: Vec<Perceived>,
+    /// Per asked CAV: the road users but itself.
+    own: Vec<Vec<Perceived>>,
+    /// The asked CAVs' slots.
+    slots: Vec<usize>,
+    /// Their vehicle ids.
+    ids: Vec<u32>,
+    /// Their commands.
+    cmds: Vec<[f64; 2]>,
 }
 
 /// What the privileged expert ([`Env::set_expert`]) perceives the other road users with.
@@ -185,6 +202,7 @@ impl Env {
             link: Link::new(&setup.cfg, cavs, 0),
             time_limit_penalty: true,
             expert: None,
+            expert_scratch: ExpertScratch::default(),
         })
     }
 
@@ -427,31 +445,49 @@ impl Env {
         let out = &mut self.last;
         out.expert.clear();
         out.expert.resize(self.cavs, None);
-        let mut objects: Vec<Perceived> = Vec::new();
+        let sc = &mut self.expert_scratch;
         match sensing {
             ExpertSensing::Bev => {
-                objects.extend(self.frame.objects().iter().map(Perceived::from_bev));
+                sc.objects.clear();
+                sc.objects
+                    .extend(self.frame.objects().iter().map(Perceived::from_bev));
             }
-            ExpertSensing::GroundTruth => crate::sensors::ground_truth(w, u32::MAX, &mut objects),
+            ExpertSensing::GroundTruth => {
+                crate::sensors::ground_truth(w, u32::MAX, &mut sc.objects)
+            }
         }
-        let on_map: Vec<(usize, &crate::world::Vehicle)> = (0..self.cavs)
-            .filter_map(|n| w.cav_vehicle(n).map(|v| (n, v)))
-            .filter(|&(n, _)| w.cavs[n].exited_at.is_none())
-            .collect();
-        let ids: Vec<u32> = on_map.iter().map(|(_, v)| v.id).collect();
-        let own: Vec<Vec<Perceived>> = on_map
+        // The CAVs on the map and not yet through, as the runner asks it.
+        sc.slots.clear();
+        sc.ids.clear();
+        for n in 0..self.cavs {
+            if let Some(v) = w.cav_vehicle(n).filter(|_| w.cavs[n].exited_at.is_none()) {
+                sc.slots.push(n);
+                sc.ids.push(v.id);
+            }
+        }
+        let asked = sc.slots.len();
+        if sc.own.len() < asked {
+            sc.own.resize_with(asked, Vec::new);
+        }
+        for (own, &id) in sc.own.iter_mut().zip(&sc.ids) {
+            own.clear();
+            own.extend(sc.objects.iter().filter(|o| o.id != id).copied());
+        }
+        let inputs: Vec<CavInput<'_>> = sc
+            .slots
             .iter()
-            .map(|(_, v)| objects.iter().filter(|o| o.id != v.id).copied().collect())
+            .zip(&sc.own)
+            .filter_map(|(&n, objs)| {
+                let v = w.cav_vehicle(n)?;
+                Some(CavInput::of_vehicle(n, v, objs, &sc.ids, true))
+            })
             .collect();
-        let inputs: Vec<CavInput<'_>> = on_map
-            .iter()
-            .zip(&own)
-            .map(|(&(n, v), objs)| CavInput::of_vehicle(n, v, objs, &ids, true))
-            .collect();
-        let mut cmds = vec![[0.0f64; 2]; inputs.len()];
-        expert.act(w.t, &w.map, &self.setup.info, &inputs, &mut cmds);
+        sc.cmds.clear();
+        sc.cmds.resize(inputs.len(), [0.0; 2]);
+        let cmds = &mut sc.cmds;
+        expert.act(w.t, &w.map, &self.setup.info, &inputs, cmds);
         let (lo, hi) = (runtime::policy::ACTION_LOW, runtime::policy::ACTION_HIGH);
-        for (c, cmd) in inputs.iter().zip(&cmds) {
+        for (c, cmd) in inputs.iter().zip(cmds.iter()) {
             if out.active[c.index] && cmd.iter().all(|v| v.is_finite()) {
                 out.expert[c.index] = Some([
                     (cmd[0] as f32).clamp(lo[0], hi[0]),
