@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Issue 6's Table I: every row the README shows, as markdown table rows on stdout.
 # Ours: `rsu-train eval` (the deployed code path) with the safety filter on and off, 1 / 2 / 3
-# CAVs on cross4, and 3 CAVs on each unseen map; the baselines: `hil-sim episodes` with `rule`,
-# `rule-bev` and `aim`, 1 / 2 / 3 CAVs on cross4. The same seeds 1..EPISODES for every row.
-# Environment: WEIGHTS (weights/default), EPISODES (10000), ROWS (all | ours | baselines).
+# CAVs on each training map (cross4, Town03 junction 730), and 3 CAVs on each unseen map; the
+# baselines: `hil-sim episodes` with `rule`, `rule-bev` and `aim`, 1 / 2 / 3 CAVs on each
+# training map. The same seeds 1..EPISODES for every row.
+# Environment: WEIGHTS (weights/default), EPISODES (10000), ROWS (all | ours | baselines),
+# MAPS (the training maps: "cross4 town03:730").
 # The CARLA rows use the towns built into hil_sim (town05:396, town07:169). Needs python3.
-# About 12 minutes for the ours rows at 10,000 episodes on this 2-core machine, 6 for the
-# baselines.
+# About 25 minutes for the ours rows at 10,000 episodes on this 2-core machine, 12 for the
+# baselines (half each with MAPS=cross4).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 weights=${WEIGHTS:-weights/default}
@@ -17,6 +19,10 @@ cargo build --release -q -p trainer -p hil_sim
 out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 n=0
+# The training maps, each with every row: cross4 and CARLA Town03's junction 730 (override with
+# MAPS="cross4").
+read -r -a maps <<< "${MAPS:-cross4 town03:730}"
+map_label() { case "$1" in town03:730) echo "Town03 junction 730" ;; *) echo "$1" ;; esac; }
 row() { # LABEL MAP_LABEL CAVS -- COMMAND...
     local label=$1 map=$2 cavs=$3
     shift 4
@@ -25,11 +31,14 @@ row() { # LABEL MAP_LABEL CAVS -- COMMAND...
     printf '%s\t%s\t%s\n' "$label" "$map" "$cavs" > "$out/$n.label"
 }
 if [ "$rows" != baselines ]; then
-    for filter in on off; do
-        for cavs in 1 2 3; do
-            if [ $filter = on ]; then label="ours (safety filter on)"; extra=(); else label="ours, no filter"; extra=(--no-safety); fi
-            row "$label" cross4 "$cavs" -- target/release/rsu-train eval --weights "$weights" \
-                --map cross4 --cavs "$cavs" --episodes "$episodes" --seed 1 "${extra[@]}"
+    for map in "${maps[@]}"; do
+        for filter in on off; do
+            for cavs in 1 2 3; do
+                if [ $filter = on ]; then label="ours (safety filter on)"; extra=(); else label="ours, no filter"; extra=(--no-safety); fi
+                row "$label" "$(map_label "$map")" "$cavs" -- target/release/rsu-train eval \
+                    --weights "$weights" --map "$map" --cavs "$cavs" --episodes "$episodes" \
+                    --seed 1 "${extra[@]}"
+            done
         done
     done
     row "ours (filter on), unseen" skew 3 -- target/release/rsu-train eval --weights "$weights" \
@@ -42,11 +51,13 @@ if [ "$rows" != baselines ]; then
     done
 fi
 if [ "$rows" != ours ]; then
-    for controller in rule rule-bev aim; do
-        for cavs in 1 2 3; do
-            row "\`$controller\`" cross4 "$cavs" -- target/release/hil-sim episodes \
-                --controller "$controller" --map cross4 --cavs "$cavs" --episodes "$episodes" \
-                --seed 1 --threads 2
+    for map in "${maps[@]}"; do
+        for controller in rule rule-bev aim; do
+            for cavs in 1 2 3; do
+                row "\`$controller\`" "$(map_label "$map")" "$cavs" -- target/release/hil-sim \
+                    episodes --controller "$controller" --map "$map" --cavs "$cavs" \
+                    --episodes "$episodes" --seed 1 --threads 2
+            done
         done
     done
 fi
