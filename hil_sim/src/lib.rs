@@ -3,8 +3,8 @@
 //! while the RSU's bird's-eye view sees everything.
 //!
 //! - [`map`]: the map model (lanes, movements, conflict zones, right-of-way, crosswalks,
-//!   buildings), the built-in `cross4` and `skew`, and [`sumo`] networks; [`map::load`] takes
-//!   `--map`.
+//!   buildings), the built-in `cross4` and `skew`, and [`sumo`] networks (CARLA's towns built
+//!   in, e.g. `town03:730`, or a file); [`map::load`] takes `--map`.
 //! - [`vehicle`] (kinematic bicycle, IDM, pure pursuit), [`world`] (human drivers, pedestrians,
 //!   collisions), [`sensors`] (BEV → `runtime::wire::BevFrame`, onboard views with occlusion),
 //!   [`v2i`] (latency, loss, watchdog).

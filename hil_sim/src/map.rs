@@ -3,7 +3,9 @@
 //! between movements, right-of-way, stop lines, crosswalks and occluding corner buildings.
 //!
 //! Maps come from [`builtin`] (`cross4`, `skew`: no files needed) or from a SUMO network
-//! ([`crate::sumo`]); [`load`] takes the `--map` argument (`cross4 | skew | PATH.net.xml:ID`).
+//! ([`crate::sumo`]): one of CARLA's towns compiled into the crate ([`CARLA_TOWNS`]) or a file.
+//! [`load`] takes the `--map` argument: `cross4 | skew | TOWN:ID | PATH.net.xml:ID`, where `TOWN`
+//! is a short name, `town01` … `town07` or `town10hd` (any case; e.g. `town03:730`).
 //! Every map is finished by [`Map::finish`], which computes the conflict zones and checks the
 //! map, and can be handed to the runtime's observation builder through [`Map::route_map`].
 //!

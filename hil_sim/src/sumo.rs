@@ -3,7 +3,8 @@
 //! [`load_junction`] reads a network written by SUMO's `netconvert` (for example CARLA's towns,
 //! converted from OpenDRIVE) and builds the plant's map of one junction; [`junctions`] lists the
 //! junctions a network holds. `--map PATH.net.xml:ID` reaches the reader through
-//! [`crate::map::load`].
+//! [`crate::map::load`], and so does a built-in CARLA town's `--map TOWN:ID` (`town03:730`),
+//! through [`load_junction_text`].
 //!
 //! ```
 //! let map = hil_sim::sumo::load_junction("maps/carla/Town03.net.xml".as_ref(), "730")?;

@@ -14,8 +14,9 @@
 //! - **Stale input.** No frame for 1.5 periods makes the input stale (reported once per
 //!   silence). If the last frame had CAVs, the fallback goes to every one of them at once and
 //!   again every period, for at most [`STALE_REPEATS`] periods; after that the CAVs are forgotten
-//!   (their own watchdogs hold them). A frame after a stale silence whose number is not above the last one starts a new
-//!   stream (a restarted client): [`Admission::Resync`].
+//!   (their own watchdogs hold them). A frame after a stale silence whose number is below the
+//!   last one starts a new stream (a restarted client): [`Admission::Resync`]. The same number
+//!   is still a duplicate, silence or not.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;

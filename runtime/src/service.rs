@@ -13,7 +13,8 @@
 //! | `P/cmd/wake` | event | — | the RSU, after each command frame |
 //! | `P/telemetry` | publish-subscribe, history 1 | [`Telemetry`] | the RSU, every 50 ms |
 //!
-//! Both ends open the services through the functions here ([`Ports`]), so their settings agree.
+//! Both ends open the services through the functions here ([`Ports`] for the frame and command
+//! services, one shared function for `P/telemetry`), so their settings agree.
 //! [`RsuClient`] is the other end, used by hil_sim's SIL and the benchmarks.
 //!
 //! # Threads
@@ -164,7 +165,9 @@ pub fn node() -> Result<Node<Ipc>, ServeError> {
     Ok(node)
 }
 
-/// The five services, opened (or created) with the settings both ends share.
+/// The four frame and command services (`P/bev`, `P/bev/wake`, `P/cmd`, `P/cmd/wake`), opened
+/// (or created) with the settings both ends share. The fifth, `P/telemetry`, is opened on its own,
+/// by one function that the RSU's telemetry thread and [`RsuClient`] both call.
 pub struct Ports {
     bev: PubSub<BevFrame>,
     bev_wake: Event,

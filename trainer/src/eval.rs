@@ -41,7 +41,8 @@ use std::sync::Arc;
 pub struct EvalOptions {
     /// Directory with `left.rsuw`, `straight.rsuw` and `right.rsuw`.
     pub weights: PathBuf,
-    /// `cross4`, `skew` or `PATH.net.xml:JUNCTION_ID`.
+    /// A `--map` spec ([`hil_sim::map::load`]): `cross4`, `skew`, a built-in CARLA town's
+    /// junction (`town03:730`) or `PATH.net.xml:JUNCTION_ID`.
     pub map: String,
     /// CAVs per episode (1–8).
     pub cavs: usize,

@@ -1,6 +1,7 @@
-//! The trainer's layer library on `ndarray` (DESIGN.md, "Trainer networks"): each layer has a
-//! forward pass and a backward pass that returns the input gradient too (the actor's loss is
-//! differentiated through the critic), and a finite-difference gradient test.
+//! The trainer's layer library on `ndarray` (`docs/ARCHITECTURE.md`, §1 for the `trainer` crate
+//! and §5 for the networks each stage trains): each layer has a forward pass and a backward pass
+//! that returns the input gradient too (the actor's loss is differentiated through the critic),
+//! and a finite-difference gradient test.
 //!
 //! Generic over the float type ([`Real`]): training runs in `f32`, the gradient tests in `f64`,
 //! where central differences are accurate to ~1e-8. Parameters live in one flat buffer per

@@ -1,4 +1,4 @@
-//! The native half of the `hil_sim` Python package: [`Envs`], a batch of `hil_sim::env::Env`
+//! The native half of the `hil_sim` Python package: `Envs`, a batch of `hil_sim::env::Env`
 //! episodes stepped with the GIL released, reading and writing numpy arrays in place through the
 //! buffer protocol. The Python half (`python/hil_sim/`) builds the PettingZoo, Gymnasium and
 //! vector interfaces on it; nothing here knows about agent names or spaces.
@@ -83,8 +83,9 @@ impl Envs {
 
 #[pymethods]
 impl Envs {
-    /// `n` environments on `map` (`cross4`, `skew` or `PATH.net.xml:JUNCTION_ID`) with `cavs`
-    /// CAV slots each; `config` is the JSON text `hil-sim --config` takes (`None`: defaults).
+    /// `n` environments on `map` (`cross4`, `skew`, a built-in CARLA town's junction such as
+    /// `town03:730`, or `PATH.net.xml:JUNCTION_ID`) with `cavs` CAV slots each; `config` is the
+    /// JSON text `hil-sim --config` takes (`None`: defaults).
     #[new]
     #[pyo3(signature = (map, cavs, n=1, config=None))]
     fn new(map: &str, cavs: usize, n: usize, config: Option<&str>) -> PyResult<Self> {

@@ -120,7 +120,8 @@ struct LinkArgs {
 
 #[derive(Args)]
 struct ExportMapArgs {
-    /// cross4 | skew | PATH.net.xml:JUNCTION_ID
+    /// cross4 | skew | TOWN:JUNCTION_ID (a built-in CARLA town: town01 … town07, town10hd; e.g.
+    /// town03:730) | PATH.net.xml:JUNCTION_ID
     #[arg(long, default_value = "cross4")]
     map: String,
     /// Output JSON file.
@@ -176,7 +177,8 @@ struct DatasetArgs {
 
 #[derive(Args)]
 struct Common {
-    /// cross4 | skew | PATH.net.xml:JUNCTION_ID
+    /// cross4 | skew | TOWN:JUNCTION_ID (a built-in CARLA town: town01 … town07, town10hd; e.g.
+    /// town03:730) | PATH.net.xml:JUNCTION_ID
     #[arg(long, default_value = "cross4")]
     map: String,
     /// JSON file overriding configuration fields (see hil_sim::config).

@@ -1,6 +1,6 @@
-//! The role policy's forward pass (DESIGN.md, Contracts → Policy): an MLP trunk on the flat
-//! observation, a residual multi-head self-attention branch over the tokens, and a tanh head
-//! squashed to the vehicle's action limits. The network is specified in `weights/FORMAT.md`.
+//! The role policy's forward pass (`docs/ARCHITECTURE.md`, §2, "Role policy"): an MLP trunk on
+//! the flat observation, a residual multi-head self-attention branch over the tokens, and a tanh
+//! head squashed to the vehicle's action limits. The network is specified in `weights/FORMAT.md`.
 //!
 //! [`Policy::new`] takes a validated [`WeightFile`], rearranges its parameters for speed and sizes
 //! every buffer for [`MAX_CAVS`] CAVs; [`Policy::forward`] then runs a batch of observations (the

@@ -14,16 +14,22 @@
 //!   each actor tensor), `config.json`, `summary.json` (with the run's budget: agent-steps,
 //!   gradient steps, summed learning rate, throughput) and `checkpoints/ep_NNNNN/` (valid
 //!   weight files).
-//! - `rsu-train dagger --init DIR --out DIR [--config FILE] [--seed S]`: DAgger (ours, see
-//!   `trainer::dagger`) from the actors in `--init`: the actors drive, the plant's privileged
+//! - `rsu-train dagger (--init DIR | --no-pretrain) --out DIR [--config FILE] [--seed S]`: DAgger
+//!   (ours, see `trainer::dagger`) from the actors in `--init` (or, with `--no-pretrain`, from
+//!   fresh actors of the online stage's architecture): the actors drive, the plant's privileged
 //!   expert labels every state they visit, and they are fitted to all labels so far. Writes
 //!   `left/straight/right.rsuw`, `dagger.csv` (one row per iteration), `config.json` and
 //!   `summary.json`.
-//! - `rsu-train all --out DIR [--config FILE] [--seed S]`: the whole pipeline from nothing with
-//!   one seed — synthetic recordings (`DIR/data`), offline (`DIR/offline`), online
+//! - `rsu-train all --out DIR [--preset full|quick] [--config FILE] [--seed S]`: the whole
+//!   pipeline from nothing with one seed — synthetic recordings (`DIR/data`), offline
+//!   (`DIR/offline`), DAgger from the offline actors when `dagger.iterations` > 0, as in both
+//!   presets (`DIR/dagger`), online from the DAgger actors, or the offline ones when DAgger is off
 //!   (`DIR/online`), and `DIR/policy/` with the three weight files and `provenance.json`
-//!   (command, seed, commit, configuration, times, and an evaluation on the deployed code path
-//!   at 1, 2 and 3 CAVs).
+//!   (command, seed, preset, commit, configuration, times, the stage summaries, and an evaluation
+//!   on the deployed code path at 1, 2 and 3 CAVs on the configuration's `map`, seed 1: `eval`
+//!   with the safety filter and `eval_policy_alone` without it). `--preset` picks the budget
+//!   (`full`, the default, or `quick`) and `--config` is laid over it field by field; every
+//!   stage's configuration is checked before the first stage runs.
 //! - `rsu-train eval --weights DIR --map M --cavs N --episodes E --seed S [--no-safety]
 //!   [--threads T] [--config FILE] [--json]`: the policy on the deployed code path (the
 //!   runtime in-process drives seeded hil_sim episodes; see `trainer::eval`), one summary object
@@ -61,7 +67,8 @@ enum Cmd {
     Online(OnlineArgs),
     /// DAgger (ours): imitation of the plant's expert on the actors' own states.
     Dagger(DaggerArgs),
-    /// The whole pipeline from nothing: synthetic recordings, offline, online, export.
+    /// The whole pipeline from nothing: synthetic recordings, offline, DAgger, online, export,
+    /// evaluation.
     All(AllArgs),
 }
 
@@ -218,7 +225,8 @@ struct OfflineArgs {
     /// Seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// The junction the recordings were made at: cross4 | skew | PATH.net.xml:JUNCTION_ID.
+    /// The junction the recordings were made at: cross4 | skew | TOWN:JUNCTION_ID (a built-in
+    /// CARLA town: town01 … town07, town10hd; e.g. town03:730) | PATH.net.xml:JUNCTION_ID.
     #[arg(long, default_value = "cross4")]
     map: String,
 }
@@ -567,7 +575,8 @@ struct EvalArgs {
     /// Directory with left.rsuw, straight.rsuw and right.rsuw.
     #[arg(long)]
     weights: PathBuf,
-    /// cross4 | skew | PATH.net.xml:JUNCTION_ID
+    /// cross4 | skew | TOWN:JUNCTION_ID (a built-in CARLA town: town01 … town07, town10hd; e.g.
+    /// town03:730) | PATH.net.xml:JUNCTION_ID
     #[arg(long, default_value = "cross4")]
     map: String,
     /// CAVs per episode (1–8).
