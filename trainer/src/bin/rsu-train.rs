@@ -1018,10 +1018,12 @@ struct AllConfig {
     /// 21 % failures at 1 CAV after 1,000 … 3,000 (cross4, 1,000 seeds, filter on).
     offline: OfflineConfig,
     /// The DAgger stage between the offline and the online one (ours, not the paper's; see
-    /// `trainer::dagger`): 8 iterations of 192 episodes, 2 epochs each (`iterations` 0 switches
-    /// it off: the ablation). With observation layout v2 it took the pipeline's policy alone
-    /// from 23.0 / 46.5 / 69.1 % failures without it (v1) to 3.5 / 8.6 / 10.4 % at 1 / 2 / 3 CAVs
-    /// (Table I's seeds 1–1,000; README, "Training, DAgger stage").
+    /// `trainer::dagger`): 8 iterations of 1,536 episodes, 2 epochs each over at most 4 M rows
+    /// per actor (`iterations` 0 switches it off: the ablation). With observation layout v2, 8 ×
+    /// 192 episodes took the pipeline's policy alone from 23.0 / 46.5 / 69.1 % failures without
+    /// it (v1) to 3.5 / 8.6 / 10.4 % at 1 / 2 / 3 CAVs (Table I's seeds 1–1,000); 8× the
+    /// episodes raised the stage's own evaluation after each iteration (docs/EXPERIMENTS.md,
+    /// 2026-12-20).
     dagger: trainer::dagger::DaggerConfig,
     /// The online stage.
     online: OnlineConfig,
@@ -1045,8 +1047,9 @@ impl Default for AllConfig {
             },
             dagger: trainer::dagger::DaggerConfig {
                 iterations: 8,
-                episodes: 192,
+                episodes: 1536,
                 epochs: 2.0,
+                max_rows: 4_000_000,
                 ..trainer::dagger::DaggerConfig::default()
             },
             online: OnlineConfig::default(),
