@@ -343,6 +343,8 @@ pub struct TickRecord {
     pub seq: u64,
     /// Tick duration, ns.
     pub tick_ns: u64,
+    /// CAVs the tick answered (commands or fallbacks).
+    pub cavs: u8,
     /// The frame was refused (validation or map id).
     pub invalid_frame: bool,
     /// CAV reports refused.
@@ -453,6 +455,7 @@ impl<G: JunctionGeometry, C: Clock> RtWorker<G, C> {
         answer.late = rec.late;
         answer.job = job.job;
         rec.tick_ns = t1.saturating_sub(t0);
+        rec.cavs = out.cav_count.min(u32::from(u8::MAX)) as u8;
         rec.allocs = alloc_count::thread_counts().since(self.alloc_base);
         rec
     }
@@ -582,7 +585,11 @@ fn fold_tick(t: &mut Telemetry, r: &TickRecord) {
     c.injected_delays += u64::from(r.injected);
     c.rt_allocations = r.allocs.allocs;
     c.rt_frees = r.allocs.frees;
-    t.tick.record(r.tick_ns);
+    // The tick's cost is what a CAV waits for: a frame without CAVs takes well under a
+    // microsecond and would only pull the percentiles down (the demo printed "tick p50 0 µs").
+    if r.cavs > 0 {
+        t.tick.record(r.tick_ns);
+    }
 }
 
 fn fold_io(t: &mut Telemetry, r: &IoRecord) {
@@ -1208,8 +1215,17 @@ mod tests {
         fold_tick(
             &mut t,
             &TickRecord {
+                seq: 3,
+                tick_ns: 400,
+                ..TickRecord::default()
+            },
+        );
+        fold_tick(
+            &mut t,
+            &TickRecord {
                 seq: 4,
                 tick_ns: 30_000,
+                cavs: 3,
                 overrides: 1,
                 invalid_reports: 2,
                 injected: true,
@@ -1257,7 +1273,7 @@ mod tests {
         let c = t.counters;
         assert_eq!(
             (c.ticks, c.frames, c.command_frames, c.last_seq),
-            (1, 1, 3, 4)
+            (2, 1, 3, 4)
         );
         assert_eq!(
             (c.deadline_misses, c.fallbacks, c.safety_overrides),
@@ -1275,7 +1291,9 @@ mod tests {
             (c.invalid_reports, c.injected_delays, c.io_allocations),
             (2, 1, 5)
         );
+        // Only the tick that served CAVs is in the histogram; both are counted.
         assert_eq!(t.tick.count, 1);
+        assert_eq!(t.tick.quantile_ns(0.5).map(|v| v >= 29_000), Some(true));
         assert_eq!(t.interval.count, 1);
     }
 

@@ -274,7 +274,8 @@ pub struct Telemetry {
     pub reserved: u32,
     /// Event counters.
     pub counters: Counters,
-    /// RT tick duration: observation, policies, safety filter, ns.
+    /// RT tick duration: observation, policies, safety filter, ns; over the ticks that answered
+    /// at least one CAV (`counters.ticks` counts every tick).
     pub tick: Histogram,
     /// Frame to command in the service: frame taken from iceoryx2 → command published, ns.
     pub frame_to_command: Histogram,
@@ -304,7 +305,7 @@ pub struct TelemetryJson {
     /// Every counter.
     #[serde(flatten)]
     pub counters: Counters,
-    /// RT tick duration.
+    /// RT tick duration, over the ticks that answered at least one CAV.
     pub tick: LatencySummary,
     /// Frame taken → command published.
     pub frame_to_command: LatencySummary,

@@ -343,3 +343,59 @@ fn a_killed_runtime_leaves_the_cavs_to_their_watchdogs_and_no_cav_causes_a_colli
     // Stopped short of the junction, the CAV cannot finish: the episode ends by its timeout.
     assert_eq!(u(&j, "timeouts"), 1, "{j}");
 }
+
+#[test]
+fn the_demo_prints_the_shipped_provenance_a_tick_cost_and_draws_an_episode() {
+    let _serial = one_at_a_time();
+    let mut demo = hil_sim(&["demo", "--episodes", "1"]);
+    // Not under cargo: the demo finds the rsu binary beside its own instead of building it.
+    demo.env_remove("CARGO");
+    let out = demo.output().expect("start the demo");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "demo failed:\n{stderr}");
+    // The provenance's own evaluation, as measured, with and without the filter.
+    let p: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../weights/default/provenance.json"
+        ))
+        .unwrap(),
+    )
+    .unwrap();
+    let pct = |key: &str| {
+        p[key]["by_cavs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| format!("{:.1}", 100.0 * e["failure_rate"].as_f64().unwrap()))
+            .collect::<Vec<_>>()
+            .join(" / ")
+    };
+    for key in ["eval", "eval_policy_alone"] {
+        assert!(
+            stderr.contains(&format!("{} % at 1 / 2 / 3 CAVs", pct(key))),
+            "{key} not printed:\n{stderr}"
+        );
+    }
+    // The tick's cost over the ticks that served a CAV: never 0 µs.
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("runtime: "))
+        .unwrap_or_else(|| panic!("no runtime line:\n{stdout}"));
+    let p50: f64 = line
+        .split("tick p50 ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no tick p50 in {line}"));
+    assert!(p50 > 1.0, "tick p50 {p50} µs: {line}");
+    // One episode drawn, at the path it prints.
+    let svg = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("one episode drawn "))
+        .and_then(|l| l.split(": ").last())
+        .unwrap_or_else(|| panic!("no episode drawn:\n{stdout}"));
+    let text = std::fs::read_to_string(svg).unwrap();
+    assert!(text.starts_with("<svg") && text.contains("CAV"), "{svg}");
+}

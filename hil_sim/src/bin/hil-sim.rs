@@ -541,27 +541,49 @@ fn demo_weights() -> anyhow::Result<(PathBuf, bool)> {
     Ok((dir, false))
 }
 
-/// One line from a shipped policy's provenance: how it was made and how it measured.
-fn provenance_line(path: &std::path::Path) -> Option<String> {
+/// Two lines from a shipped policy's provenance: how it was made, and how it measured on the
+/// deployed code path (with the safety filter and without it) at the commit that measured it
+/// (`rsu-train provenance` re-measures it when the code changes what the weights score).
+fn provenance_lines(path: &std::path::Path) -> Option<[String; 2]> {
     let p: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
-    let rates: Vec<String> = p["eval"]["by_cavs"]
-        .as_array()?
-        .iter()
-        .map(|e| {
-            format!(
-                "{} CAV {:.1} % of {}",
-                e["cavs"],
-                100.0 * e["failure_rate"].as_f64().unwrap_or(f64::NAN),
-                e["episodes"]
-            )
-        })
-        .collect();
-    Some(format!(
-        "made by `{}` at commit {}; measured failure rate (deployed path, safety filter on): {}",
-        p["command"].as_str()?,
-        p["commit"].as_str()?.get(..10)?,
-        rates.join(", ")
-    ))
+    let rates = |key: &str| -> Option<String> {
+        let by = p[key]["by_cavs"].as_array()?;
+        let pct: Vec<String> = by
+            .iter()
+            .map(|e| {
+                format!(
+                    "{:.1}",
+                    100.0 * e["failure_rate"].as_f64().unwrap_or(f64::NAN)
+                )
+            })
+            .collect();
+        Some(format!(
+            "{} % at {} CAVs ({} episodes each)",
+            pct.join(" / "),
+            by.iter()
+                .map(|e| e["cavs"].to_string())
+                .collect::<Vec<_>>()
+                .join(" / "),
+            by.first()?["episodes"]
+        ))
+    };
+    let measured_at = p["evaluated"]["commit"]
+        .as_str()
+        .or(p["commit"].as_str())?
+        .get(..10)?;
+    Some([
+        format!(
+            "made by `{}` at commit {}",
+            p["command"].as_str()?,
+            p["commit"].as_str()?.get(..10)?
+        ),
+        format!(
+            "measured at commit {measured_at} on {}, seeds from 1: failure rate with the safety filter {}; the policy alone {}",
+            p["eval"]["map"].as_str()?,
+            rates("eval")?,
+            rates("eval_policy_alone").unwrap_or_else(|| "not measured".into())
+        ),
+    ])
 }
 
 /// The rsu binary for the demo; under `cargo run`, builds it first (same profile).
@@ -589,7 +611,10 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
     let (weights, trained) = demo_weights()?;
     if trained {
         eprintln!("demo: shipped policy {}", weights.display());
-        if let Some(line) = provenance_line(&weights.join("provenance.json")) {
+        for line in provenance_lines(&weights.join("provenance.json"))
+            .into_iter()
+            .flatten()
+        {
             eprintln!("demo: {line}");
         }
     } else {
@@ -628,6 +653,30 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
         ));
     }
     let wall = start.elapsed().as_secs_f64();
+    // One episode drawn: the 3-CAV episode of seed 1 once more, its recording kept.
+    let (ep, rec) = episode::run(&setup, &mut session.link, 3, 1, true);
+    let svg_path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("target")
+        .join("demo")
+        .join("cross4_3cavs_seed1.svg");
+    let drawn = match rec {
+        Some(rec) => {
+            let opts = hil_sim::render::RenderOptions {
+                title: Some(format!(
+                    "cross4 · SIL, {} policy · 3 CAVs · seed 1 · {:?}",
+                    if trained { "shipped" } else { "random" },
+                    ep.outcome
+                )),
+                ..Default::default()
+            };
+            let svg = hil_sim::render::render_svg(&setup.map, &rec, &opts);
+            std::fs::create_dir_all(svg_path.parent().unwrap_or(&svg_path))
+                .and_then(|()| std::fs::write(&svg_path, svg))
+                .map_err(|e| format!("cannot write {}: {e}", svg_path.display()))
+        }
+        None => Err("the episode kept no recording".to_string()),
+    };
     let r = sil_report(session)?;
     let mut out = std::io::stdout().lock();
     writeln!(
@@ -660,11 +709,23 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
             c("off_road")
         )?;
     }
-    let us = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.0} µs"));
-    writeln!(out, "runtime: {} ticks, tick p50 {} / p99 {}, round trip p50 {} / p99 {}, {} deadline misses, {} safety overrides (braking), {} lane-guard corrections, {} junction clearings, {} RT allocations",
-        r["ticks"], us(&r["tick_us"]["p50_us"]), us(&r["tick_us"]["p99_us"]),
+    let us = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.1} µs"));
+    writeln!(out, "runtime: {} ticks ({} with CAVs: tick p50 {} / p99 {}), round trip p50 {} / p99 {}, {} deadline misses, {} safety overrides (braking), {} lane-guard corrections, {} junction clearings, {} RT allocations",
+        r["ticks"], r["tick_us"]["count"], us(&r["tick_us"]["p50_us"]), us(&r["tick_us"]["p99_us"]),
         us(&r["round_trip_us"]["p50_us"]), us(&r["round_trip_us"]["p99_us"]),
         r["deadline_misses"], r["safety_overrides"], r["safety_lane_corrections"], r["safety_clearings"], r["rt_allocations"])?;
+    match drawn {
+        Ok(()) => writeln!(
+            out,
+            "one episode drawn (3 CAVs, seed 1, {:?} after {:.1} s): {}",
+            ep.outcome,
+            ep.sim_time,
+            std::fs::canonicalize(&svg_path)
+                .unwrap_or(svg_path.clone())
+                .display()
+        )?,
+        Err(e) => writeln!(out, "no episode drawn: {e}")?,
+    }
     Ok(())
 }
 

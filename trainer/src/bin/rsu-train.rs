@@ -30,6 +30,11 @@
 //!   with the safety filter and `eval_policy_alone` without it). `--preset` picks the budget
 //!   (`full`, the default, or `quick`) and `--config` is laid over it field by field; every
 //!   stage's configuration is checked before the first stage runs.
+//! - `rsu-train provenance --weights DIR [--episodes E]`: re-measures `DIR/provenance.json`
+//!   with the code as it is, for when the runtime, the filter or the plant change what the
+//!   shipped weights score: `eval` and `eval_policy_alone` as `all` measures them, `files` (each
+//!   weight file's size, CRC-32 and layout hash) and `evaluated` (the commit and command of this
+//!   measurement). The training record (command, commit, configuration, stage summaries) stays.
 //! - `rsu-train eval --weights DIR --map M --cavs N --episodes E --seed S [--no-safety]
 //!   [--threads T] [--config FILE] [--json]`: the policy on the deployed code path (the
 //!   runtime in-process drives seeded hil_sim episodes; see `trainer::eval`), one summary object
@@ -70,6 +75,21 @@ enum Cmd {
     /// The whole pipeline from nothing: synthetic recordings, offline, DAgger, online, export,
     /// evaluation.
     All(AllArgs),
+    /// Re-measures a policy directory's provenance with the code as it is: its evaluation and
+    /// its weight files' sizes, CRC-32s and layout hashes (the training record stays).
+    Provenance(ProvenanceArgs),
+}
+
+#[derive(clap::Args)]
+struct ProvenanceArgs {
+    /// Policy directory: left/straight/right.rsuw and the provenance.json that `rsu-train all`
+    /// wrote beside them (rewritten in place, e.g. weights/default).
+    #[arg(long)]
+    weights: PathBuf,
+    /// Episodes per CAV count and filter setting [default: the provenance's
+    /// `config.eval_episodes`].
+    #[arg(long)]
+    episodes: Option<u64>,
 }
 
 #[derive(clap::Args)]
@@ -1214,34 +1234,8 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
             .with_context(|| format!("cannot copy {f}"))?;
     }
     let train_s = offline::seconds_since(started);
-    // With the safety filter (as deployed) and without it (the policy alone, issue 23).
-    let mut evals = Vec::new();
-    let mut alone = Vec::new();
-    for (safety, cavs) in [true, false]
-        .into_iter()
-        .flat_map(|f| (1..=3).map(move |c| (f, c)))
-    {
-        let opts = trainer::eval::EvalOptions {
-            map: cfg.map.clone(),
-            cavs,
-            episodes: cfg.eval_episodes,
-            seed: 1,
-            safety,
-            ..trainer::eval::EvalOptions::new(policy.clone())
-        };
-        let s = trainer::eval::evaluate(&opts)?;
-        let list = if safety { &mut evals } else { &mut alone };
-        list.push(serde_json::json!({
-            "cavs": cavs,
-            "episodes": s["episodes"],
-            "failure_rate": s["failure_rate"],
-            "failure_rate_ci95": s["failure_rate_ci95"],
-            "collisions": s["collisions"],
-            "off_road": s["off_road"],
-            "timeouts": s["timeouts"],
-            "mean_travel_time_s": s["mean_travel_time_s"],
-        }));
-    }
+    let (evals, alone) = provenance_eval(&policy, &cfg.map, cfg.eval_episodes)?;
+    let files = weight_files(&policy)?;
     let provenance = serde_json::json!({
         "command": format!("rsu-train all --out {} --seed {} --preset {}{}", a.out.display(), a.seed,
             serde_json::to_value(a.preset)?.as_str().unwrap_or("?"),
@@ -1258,8 +1252,10 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
         "offline": offline,
         "dagger": dagger,
         "online": online,
-        "eval": {"map": cfg.map, "seed": 1, "safety_filter": true, "by_cavs": evals},
-        "eval_policy_alone": {"map": cfg.map, "seed": 1, "safety_filter": false, "by_cavs": alone},
+        "eval": evals,
+        "eval_policy_alone": alone,
+        "files": files,
+        "evaluated": {"commit": commit.0, "tracked_files_changed": commit.1, "command": "rsu-train all"},
         "seconds_total": offline::seconds_since(started),
     });
     std::fs::write(
@@ -1267,6 +1263,121 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
         serde_json::to_string_pretty(&provenance)? + "\n",
     )?;
     Ok(provenance)
+}
+
+/// The evaluation a provenance holds: the policy in `dir` on the deployed code path at 1, 2 and
+/// 3 CAVs on `map`, seeds from 1, with the safety filter (as deployed; `eval`) and without it
+/// (the policy alone, issue 23; `eval_policy_alone`).
+fn provenance_eval(
+    dir: &Path,
+    map: &str,
+    episodes: u64,
+) -> anyhow::Result<(serde_json::Value, serde_json::Value)> {
+    let mut evals = Vec::new();
+    let mut alone = Vec::new();
+    for (safety, cavs) in [true, false]
+        .into_iter()
+        .flat_map(|f| (1..=3).map(move |c| (f, c)))
+    {
+        let opts = trainer::eval::EvalOptions {
+            map: map.to_string(),
+            cavs,
+            episodes,
+            seed: 1,
+            safety,
+            ..trainer::eval::EvalOptions::new(dir.to_path_buf())
+        };
+        let s = trainer::eval::evaluate(&opts)?;
+        let list = if safety { &mut evals } else { &mut alone };
+        list.push(serde_json::json!({
+            "cavs": cavs,
+            "episodes": s["episodes"],
+            "failure_rate": s["failure_rate"],
+            "failure_rate_ci95": s["failure_rate_ci95"],
+            "collisions": s["collisions"],
+            "off_road": s["off_road"],
+            "timeouts": s["timeouts"],
+            "mean_travel_time_s": s["mean_travel_time_s"],
+        }));
+    }
+    let block = |safety: bool, by: Vec<serde_json::Value>| serde_json::json!({"map": map, "seed": 1, "safety_filter": safety, "by_cavs": by});
+    Ok((block(true, evals), block(false, alone)))
+}
+
+/// What identifies the weight files in `dir`: per role, the file's size, its CRC-32 (of the
+/// bytes before the 4-byte trailer, i.e. the checksum the file carries; the CRC of a whole file
+/// with its trailer is the same constant for every file) and the observation layout hash in its
+/// header (hex strings).
+fn weight_files(dir: &Path) -> anyhow::Result<serde_json::Value> {
+    let mut files = serde_json::Map::new();
+    for r in Role::ALL {
+        let f = format!("{}.rsuw", r.name());
+        let path = dir.join(&f);
+        let bytes = std::fs::read(&path).with_context(|| format!("{}", path.display()))?;
+        let header = weights::WeightFile::parse_header(&bytes)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        files.insert(
+            f,
+            serde_json::json!({
+                "bytes": bytes.len(),
+                "crc32": format!(
+                    "{:08x}",
+                    weights::crc32(&bytes[..bytes.len().saturating_sub(weights::CHECKSUM_SIZE)])
+                ),
+                "layout_hash": format!("{:016x}", header.layout_hash),
+            }),
+        );
+    }
+    Ok(serde_json::Value::Object(files))
+}
+
+fn run_provenance(a: &ProvenanceArgs) -> anyhow::Result<serde_json::Value> {
+    let path = a.weights.join("provenance.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?;
+    let mut p: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: not JSON: {e}", path.display()))?;
+    let Some(obj) = p.as_object_mut() else {
+        anyhow::bail!("{}: a JSON object is needed", path.display());
+    };
+    let field = |key: &str| -> anyhow::Result<&serde_json::Value> {
+        obj.get("config")
+            .and_then(|c| c.get(key))
+            .ok_or_else(|| anyhow::anyhow!("{}: config.{key} is missing", path.display()))
+    };
+    let map = field("map")?
+        .as_str()
+        .ok_or_else(|| anyhow::anyhow!("{}: config.map is not a string", path.display()))?
+        .to_string();
+    let episodes = match a.episodes {
+        Some(e) => e,
+        None => field("eval_episodes")?.as_u64().ok_or_else(|| {
+            anyhow::anyhow!(
+                "{}: config.eval_episodes is not a whole number",
+                path.display()
+            )
+        })?,
+    };
+    if !(1..=1_000_000).contains(&episodes) {
+        anyhow::bail!("--episodes: 1 to 1000000 (got {episodes})");
+    }
+    let files = weight_files(&a.weights)?;
+    let (evals, alone) = provenance_eval(&a.weights, &map, episodes)?;
+    let commit = commit();
+    obj.insert("eval".into(), evals);
+    obj.insert("eval_policy_alone".into(), alone);
+    obj.insert("files".into(), files);
+    obj.insert(
+        "evaluated".into(),
+        serde_json::json!({
+            "commit": commit.0,
+            "tracked_files_changed": commit.1,
+            "command": format!("rsu-train provenance --weights {}{}", a.weights.display(),
+                a.episodes.map_or(String::new(), |e| format!(" --episodes {e}"))),
+        }),
+    );
+    std::fs::write(&path, serde_json::to_string_pretty(&p)? + "\n")
+        .with_context(|| format!("{}", path.display()))?;
+    Ok(p)
 }
 
 fn main() {
@@ -1277,6 +1388,7 @@ fn main() {
         Cmd::Online(a) => run_online(a).map(Some),
         Cmd::Dagger(a) => run_dagger(a).map(Some),
         Cmd::All(a) => run_all(a).map(Some),
+        Cmd::Provenance(a) => run_provenance(a).map(Some),
     };
     match result {
         Ok(Some(summary)) => match serde_json::to_string_pretty(&summary) {
@@ -1353,6 +1465,112 @@ mod tests {
         back.dagger.iterations = full.dagger.iterations;
         back.dagger.episodes = full.dagger.episodes;
         assert_eq!(back, full, "nothing else differs");
+    }
+
+    #[test]
+    fn the_shipped_weight_files_are_the_ones_their_provenance_measured() {
+        // A re-trained or edited weight file, or a new observation layout, without
+        // `rsu-train provenance --weights weights/default` afterwards fails here.
+        let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../weights/default"));
+        let p: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("provenance.json")).unwrap())
+                .unwrap();
+        assert_eq!(p["files"], weight_files(dir).unwrap(), "sizes and CRC-32s");
+        let layout = format!("{:016x}", runtime::obs::LAYOUT_HASH);
+        for r in Role::ALL {
+            let f = format!("{}.rsuw", r.name());
+            assert_eq!(p["files"][&f]["layout_hash"], layout.as_str(), "{f}");
+        }
+        for key in ["eval", "eval_policy_alone"] {
+            let by = p[key]["by_cavs"].as_array().unwrap();
+            assert_eq!(by.len(), 3, "{key}: 1, 2 and 3 CAVs");
+        }
+    }
+
+    #[test]
+    fn provenance_re_measures_and_keeps_the_training_record() {
+        let shipped = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../weights/default"));
+        let dir = std::env::temp_dir().join(format!("rsu-train-prov-ok-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for f in [
+            "left.rsuw",
+            "straight.rsuw",
+            "right.rsuw",
+            "provenance.json",
+        ] {
+            std::fs::copy(shipped.join(f), dir.join(f)).unwrap();
+        }
+        let before: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("provenance.json")).unwrap())
+                .unwrap();
+        let p = run_provenance(&ProvenanceArgs {
+            weights: dir.clone(),
+            episodes: Some(2),
+        })
+        .unwrap();
+        let written: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("provenance.json")).unwrap())
+                .unwrap();
+        assert_eq!(written["files"], p["files"]);
+        assert_eq!(written["evaluated"], p["evaluated"]);
+        assert_eq!(written["eval"]["by_cavs"][2]["episodes"], 2);
+        for key in [
+            "command",
+            "commit",
+            "config",
+            "seed",
+            "dagger",
+            "online",
+            "seconds_total",
+        ] {
+            assert_eq!(p[key], before[key], "{key} is the training record");
+        }
+        for (key, filter) in [("eval", true), ("eval_policy_alone", false)] {
+            assert_eq!(p[key]["safety_filter"], filter);
+            let by = p[key]["by_cavs"].as_array().unwrap();
+            let cavs: Vec<u64> = by.iter().map(|b| b["cavs"].as_u64().unwrap()).collect();
+            assert_eq!(cavs, [1, 2, 3]);
+            assert!(by.iter().all(|b| b["episodes"] == 2), "{key}");
+        }
+        assert_eq!(p["files"], weight_files(shipped).unwrap());
+        assert!(p["evaluated"]["command"]
+            .as_str()
+            .unwrap()
+            .ends_with("--episodes 2"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn provenance_refuses_a_directory_without_a_usable_provenance() {
+        let dir = std::env::temp_dir().join(format!("rsu-train-prov-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let run = |episodes| {
+            run_provenance(&ProvenanceArgs {
+                weights: dir.clone(),
+                episodes,
+            })
+            .unwrap_err()
+            .to_string()
+        };
+        assert!(run(None).contains("provenance.json"), "missing file");
+        std::fs::write(dir.join("provenance.json"), "[1]").unwrap();
+        assert!(run(None).contains("a JSON object is needed"));
+        std::fs::write(dir.join("provenance.json"), "{").unwrap();
+        assert!(run(None).contains("not JSON"));
+        std::fs::write(
+            dir.join("provenance.json"),
+            r#"{"config": {"eval_episodes": 5}}"#,
+        )
+        .unwrap();
+        assert!(run(None).contains("config.map is missing"));
+        std::fs::write(
+            dir.join("provenance.json"),
+            r#"{"config": {"map": "cross4", "eval_episodes": 5}}"#,
+        )
+        .unwrap();
+        assert!(run(Some(0)).contains("--episodes"));
+        assert!(run(None).contains("left.rsuw"), "no weight files");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
