@@ -5,7 +5,9 @@
 # baselines: `hil-sim episodes` with `rule`, `rule-bev` and `aim`, 1 / 2 / 3 CAVs on each
 # training map. The same seeds 1..EPISODES for every row.
 # Environment: WEIGHTS (weights/default), EPISODES (10000), ROWS (all | ours | baselines),
-# MAPS (the training maps: "cross4 town03:730").
+# MAPS (the training maps: "cross4 town03:730"), JSON_DIR (when set, each row is also saved there
+# as NAME.json: {"policy", "map", "cavs", "command", "result": the command's JSON}, NAME such as
+# ours-filter_cross4_3cav or rule-bev_town03-730_1cav; `benches/results.sh` reads them).
 # The CARLA rows use the towns built into hil_sim (town05:396, town07:169). Needs python3.
 # About 25 minutes for the ours rows at 10,000 episodes on this 2-core machine, 12 for the
 # baselines (half each with MAPS=cross4).
@@ -29,6 +31,21 @@ row() { # LABEL MAP_LABEL CAVS -- COMMAND...
     n=$((n + 1))
     "$@" --json > "$out/$n.json"
     printf '%s\t%s\t%s\n' "$label" "$map" "$cavs" > "$out/$n.label"
+    if [ -n "${JSON_DIR:-}" ]; then
+        python3 - "$JSON_DIR" "$out/$n.json" "$label" "$map" "$cavs" "$@" --json <<'EOF'
+import json, os, shlex, sys
+dir_, raw, label, map_, cavs, argv = *sys.argv[1:6], sys.argv[6:]
+arg = lambda k: argv[argv.index(k) + 1] if k in argv else None
+who = arg("--controller") or ("ours-nofilter" if "--no-safety" in argv else "ours-filter")
+name = f"{who}_{arg('--map').replace(':', '-')}_{cavs}cav"
+row = {"policy": label, "map": map_, "cavs": int(cavs), "command": shlex.join(argv),
+       "result": json.load(open(raw))}
+os.makedirs(dir_, exist_ok=True)
+with open(os.path.join(dir_, name + ".json"), "w") as f:
+    json.dump(row, f, indent=1)
+    f.write("\n")
+EOF
+    fi
 }
 if [ "$rows" != baselines ]; then
     for map in "${maps[@]}"; do
