@@ -35,7 +35,6 @@ use weights::{Role, WeightFile};
 use crate::cql::ConfigError;
 use crate::mappo::{role_of, MappoConfig, ObsBatch, PolicyNet};
 use crate::nn::{flush_denormals, Adam};
-use crate::transitions::ActionLimits;
 
 /// The DAgger stage's settings (`rsu-train dagger --config`, and `dagger` in `rsu-train all`).
 /// The maps, the curriculum of CAV counts and scenes and the actors' architecture are the online
@@ -229,15 +228,7 @@ fn data_loss(actors: &[PolicyNet], data: &Data, steer_weight: f32) -> f64 {
     sum / n as f64
 }
 
-/// An expert command in m/s², rad/s mapped to the squashed space `(−1, 1)` (the inverse of
-/// [`crate::mappo::to_limits`], held just inside the open interval).
-pub fn squash_target(a: [f32; 2]) -> [f32; 2] {
-    let l = ActionLimits::default();
-    std::array::from_fn(|j| {
-        let (lo, hi) = (l.low[j] as f32, l.high[j] as f32);
-        (2.0 * (a[j] - lo) / (hi - lo) - 1.0).clamp(-0.999, 0.999)
-    })
-}
+pub use crate::mappo::squash_target;
 
 /// One episode: the agents are driven by the actors or (each with probability `beta`, drawn
 /// once per agent) by the expert; with the env's expert on, every active agent-step is

@@ -66,7 +66,7 @@ use std::ops::Range;
 use ndarray::{s, Array2, Array3, ArrayView2, Axis};
 use serde::{Deserialize, Serialize};
 
-use hil_sim::env::Env;
+use hil_sim::env::{Env, ExpertSensing};
 use hil_sim::episode::{sub_seed, Outcome};
 use runtime::obs::{Observation, EGO_DIM, K_VEH, N_TOKENS, OBS_DIM, PED_DIM, P_PED, VEH_DIM};
 use runtime::policy::Architecture;
@@ -233,6 +233,14 @@ pub struct MappoConfig {
     /// still charged every step, by the reward's time penalty). Evaluation and outcomes are
     /// unchanged: a timeout is a failure either way.
     pub time_limit: TimeLimit,
+    /// Weight of an imitation term in the actors' loss (ours, not the paper's; in the manner of
+    /// DAPG's demonstration-augmented policy gradient): the squared error of each actor's
+    /// squashed mean against the plant's privileged expert on every state the rollouts visit
+    /// (`rule-bev`'s driver on the true state, DAgger's labeller), summed over the two actions
+    /// and averaged over the minibatch, beside the PPO surrogate. It holds fine-tuning near the
+    /// expert where the reward's gradient is noise and lets it move where the reward says the
+    /// expert is wrong. 0 (the default) switches it off, and no expert is asked.
+    pub expert_coef: f64,
     /// A fresh actor's (`--no-pretrain`) head starts with its weights ×0.01 and the bias that
     /// maps its output to 0 m/s² and 0 rad/s (CleanRL's small-std output layer). The affine
     /// squash maps 0 to the middle of the limits, −1.5 m/s² for −6…3, so a fresh head with bias
@@ -345,6 +353,7 @@ impl Default for MappoConfig {
             huber_delta: 10.0,
             value_clip: None,
             time_limit: TimeLimit::Terminal,
+            expert_coef: 0.0,
             centred_head: true,
             hidden: vec![256, 256],
             critic_hidden: vec![256, 256],
@@ -457,6 +466,9 @@ impl MappoConfig {
         }
         if !pos(self.huber_delta) {
             return bad("huber_delta", "must be positive");
+        }
+        if !(self.expert_coef.is_finite() && (0.0..=1000.0).contains(&self.expert_coef)) {
+            return bad("expert_coef", "must be in [0, 1000]");
         }
         if self.value_clip.is_some_and(|c| !pos(c)) {
             return bad("value_clip", "must be positive");
@@ -857,6 +869,17 @@ pub fn centred_bias() -> [f32; 2] {
     })
 }
 
+/// A command in m/s², rad/s mapped to the squashed space `(−1, 1)` (the inverse of
+/// [`to_limits`], held just inside the open interval): the target of the imitation term and of
+/// DAgger's fit.
+pub fn squash_target(a: [f32; 2]) -> [f32; 2] {
+    let l = ActionLimits::default();
+    std::array::from_fn(|j| {
+        let (lo, hi) = (l.low[j] as f32, l.high[j] as f32);
+        (2.0 * (a[j] - lo) / (hi - lo) - 1.0).clamp(-0.999, 0.999)
+    })
+}
+
 /// A squashed action in `(-1, 1)²` mapped to the vehicle's limits (m/s², rad/s).
 pub fn to_limits(a: [f32; 2]) -> [f32; 2] {
     let l = ActionLimits::default();
@@ -1196,6 +1219,9 @@ pub struct Transition {
     pub logp: f32,
     /// `V(s)` in return units when it was collected.
     pub value: f32,
+    /// The expert's command for this state in the squashed space (with
+    /// [`MappoConfig::expert_coef`] > 0; else `None`).
+    pub expert: Option<[f32; 2]>,
     /// The reward of the step.
     pub reward: f32,
     /// The state after this step is absorbing (the agent got through, crashed, left the road,
@@ -1289,6 +1315,9 @@ pub fn run_episode(env: &mut Env, seed: u64, learner: &Learner, rng: &mut Rng) -
     let hold = learner.cfg.noise_hold_steps.max(1);
     let truncate = learner.cfg.time_limit == TimeLimit::Bootstrap;
     let timeout_penalty = env.config().reward.penalty as f32;
+    if learner.cfg.expert_coef > 0.0 {
+        env.set_expert(Some(ExpertSensing::GroundTruth));
+    }
     let mut open: Vec<Vec<Transition>> = vec![Vec::new(); cavs];
     let mut done_trajs: Vec<Vec<Transition>> = Vec::new();
     let mut noise = vec![[0.0f64; 2]; cavs];
@@ -1327,6 +1356,7 @@ pub fn run_episode(env: &mut Env, seed: u64, learner: &Learner, rng: &mut Rng) -
                         u,
                         logp: log_prob(u, mean, ls),
                         value: values[k],
+                        expert: step.expert.get(n).copied().flatten().map(squash_target),
                         reward: 0.0,
                         terminal: false,
                         bootstrap: 0.0,
@@ -1415,6 +1445,9 @@ pub struct UpdateStats {
     pub approx_kl: f64,
     /// Share of samples whose ratio was clipped.
     pub clip_frac: f64,
+    /// The imitation term ([`MappoConfig::expert_coef`] × squared error to the expert, summed
+    /// over the two actions; 0 when off).
+    pub imitation_loss: f64,
     /// Mean σ of the actions (normalised units, pre-squash).
     pub std: f64,
     /// The actors were updated (false during the critic's warm-up).
@@ -1754,6 +1787,7 @@ impl Learner {
                     acc.actor_loss += a.loss;
                     acc.approx_kl += a.kl;
                     acc.clip_frac += a.clip_frac;
+                    acc.imitation_loss += a.imitation;
                 }
                 batches += 1;
             }
@@ -1766,6 +1800,7 @@ impl Learner {
         acc.actor_loss /= b;
         acc.approx_kl /= b;
         acc.clip_frac /= b;
+        acc.imitation_loss /= b;
         let c = 0.5 * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln();
         let k = self.actors.len() as f64;
         acc.entropy = self
@@ -1868,6 +1903,7 @@ impl Learner {
                 total.loss += s.loss * rows.len() as f64 / idx.len() as f64;
                 total.kl += s.kl * rows.len() as f64 / idx.len() as f64;
                 total.clip_frac += s.clip_frac * rows.len() as f64 / idx.len() as f64;
+                total.imitation += s.imitation * rows.len() as f64 / idx.len() as f64;
             }
             total
         };
@@ -1917,6 +1953,7 @@ struct ActorStats {
     loss: f64,
     kl: f64,
     clip_frac: f64,
+    imitation: f64,
 }
 
 /// One actor's PPO step on its rows `(index, importance weight)`.
@@ -1958,6 +1995,15 @@ fn actor_step(
         for j in 0..2 {
             d_mean[[r, j]] = (g * z[j] / sigma[j]) as f32;
             d_ls[j] += g * (z[j] * z[j] - 1.0);
+        }
+        // The imitation term: coef · Σ_j (tanh μ_j − y_j)² / k.
+        if let (Some(y), true) = (t.expert, cfg.expert_coef > 0.0) {
+            for j in 0..2 {
+                let m = f64::from(pass.mean[[r, j]]).tanh();
+                let e = m - f64::from(y[j]);
+                st.imitation += cfg.expert_coef * e * e / k;
+                d_mean[[r, j]] += (cfg.expert_coef * 2.0 * e * (1.0 - m * m) / k) as f32;
+            }
         }
     }
     // The entropy bonus: −c_ent · Σ_j (log σ_j + const). A scheduled σ is not learned.
@@ -2534,7 +2580,7 @@ mod tests {
     #[test]
     fn bad_configurations_are_named() {
         type Spoil = fn(&mut MappoConfig);
-        let cases: [(&str, Spoil); 14] = [
+        let cases: [(&str, Spoil); 16] = [
             ("critic_warmup_explained_variance", |c| {
                 c.critic_warmup_explained_variance = Some(f64::NAN)
             }),
@@ -2551,6 +2597,8 @@ mod tests {
             ("curriculum", |c| c.curriculum[0].clutter = -0.5),
             ("maps", |c| c.maps.clear()),
             ("actor_lr", |c| c.actor_lr = f64::NAN),
+            ("expert_coef", |c| c.expert_coef = -1.0),
+            ("expert_coef", |c| c.expert_coef = f64::INFINITY),
         ];
         for (field, spoil) in cases {
             let mut c = MappoConfig::default();
@@ -2565,11 +2613,15 @@ mod tests {
 mod bandit {
     use super::*;
 
-    /// One-step episodes with reward `−(a₀ − 0.5)² − (a₁ + 0.3)²` in squashed units: PPO must
-    /// move the deterministic action to (0.5, −0.3).
-    #[test]
-    fn ppo_solves_a_continuous_bandit() {
+    /// 60 updates of 256 one-step episodes with reward `reward(a)` (squashed units) and the
+    /// expert's command `expert` on every step; the deterministic action before and after.
+    fn bandit(
+        expert_coef: f64,
+        reward: fn([f32; 2]) -> f32,
+        expert: Option<[f32; 2]>,
+    ) -> ([f32; 2], [f32; 2]) {
         let cfg = MappoConfig {
+            expert_coef,
             hidden: vec![16],
             critic_hidden: vec![16],
             d_model: 0,
@@ -2612,7 +2664,8 @@ mod bandit {
                         u,
                         logp: log_prob(u, m, ls),
                         value: learner.norm.denormalise(f64::from(value)) as f32,
-                        reward: -(a[0] - 0.5).powi(2) - (a[1] + 0.3).powi(2),
+                        expert,
+                        reward: reward(a),
                         terminal: true,
                         bootstrap: 0.0,
                     }
@@ -2627,10 +2680,50 @@ mod bandit {
             };
             learner.update(std::slice::from_ref(&ep), 0.5);
         }
-        let end = act(&learner);
+        (start, act(&learner))
+    }
+
+    /// Reward `−(a₀ − 0.5)² − (a₁ + 0.3)²`: PPO must move the deterministic action to
+    /// (0.5, −0.3).
+    #[test]
+    fn ppo_solves_a_continuous_bandit() {
+        let (start, end) = bandit(0.0, |a| -(a[0] - 0.5).powi(2) - (a[1] + 0.3).powi(2), None);
         assert!(
             (end[0] - 0.5).abs() < 0.1 && (end[1] + 0.3).abs() < 0.1,
             "{start:?} → {end:?}"
         );
+    }
+
+    /// A flat reward carries no signal; the imitation term alone brings the action to the
+    /// expert's command, and with `expert_coef` 0 the labels are ignored.
+    #[test]
+    fn the_imitation_term_pulls_the_actor_to_the_experts_command() {
+        let expert = Some(squash_target([1.5, -0.24])); // (0.667, −0.4) squashed
+        let y = expert.unwrap();
+        let (start, end) = bandit(1.0, |_| 0.0, expert);
+        assert!(
+            (end[0] - y[0]).abs() < 0.05 && (end[1] - y[1]).abs() < 0.05,
+            "{start:?} → {end:?}, expert {y:?}"
+        );
+        let (start, end) = bandit(0.0, |_| 0.0, expert);
+        assert!(
+            (end[0] - start[0]).abs() < 0.2
+                && (end[1] - start[1]).abs() < 0.2
+                && (end[0] - y[0]).abs() > 0.3,
+            "{start:?} → {end:?} without the term"
+        );
+    }
+
+    /// Where the reward and the expert disagree, the reward moves the action away from the
+    /// expert's command (a small coefficient: the term anchors, it does not decide).
+    #[test]
+    fn the_reward_can_overrule_a_weakly_weighted_expert() {
+        let expert = Some([0.0f32, 0.0]);
+        let (start, end) = bandit(
+            0.01,
+            |a| -(a[0] - 0.5).powi(2) - (a[1] + 0.3).powi(2),
+            expert,
+        );
+        assert!(end[0] > 0.3 && end[1] < -0.15, "{start:?} → {end:?}");
     }
 }

@@ -120,7 +120,7 @@ pub fn budget(rows: &[OnlineRow]) -> Budget {
 
 /// The CSV header of [`OnlineRow::csv`].
 pub const ONLINE_COLUMNS: &str = "update,episodes,map,cavs,batch_episodes,reward,success_rate,\
-collisions,off_road,timeouts,transitions,actor_loss,critic_loss,explained_variance,entropy,approx_kl,clip_frac,std,\
+collisions,off_road,timeouts,transitions,actor_loss,critic_loss,explained_variance,entropy,approx_kl,clip_frac,imitation_loss,std,\
 actors_trained,actor_steps,actor_lr,eval_success_rate,eval_reward,select_score,rollout_s,update_s";
 
 impl OnlineRow {
@@ -128,7 +128,7 @@ impl OnlineRow {
     pub fn csv(&self) -> String {
         let s = &self.stats;
         format!(
-            "{},{},\"{}\",{},{},{:.6},{:.4},{},{},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.4},{:.5},{},{},{:.3e},{},{},{},{:.3},{:.3}",
+            "{},{},\"{}\",{},{},{:.6},{:.4},{},{},{},{},{:.6},{:.6},{:.4},{:.6},{:.6},{:.4},{:.6},{:.5},{},{},{:.3e},{},{},{},{:.3},{:.3}",
             self.update,
             self.episodes,
             self.map.replace('"', "'"),
@@ -146,6 +146,7 @@ impl OnlineRow {
             s.entropy,
             s.approx_kl,
             s.clip_frac,
+            s.imitation_loss,
             s.std,
             s.actors_trained,
             s.actor_steps,
