@@ -2698,8 +2698,8 @@ mod bandit {
     /// expert's command, and with `expert_coef` 0 the labels are ignored.
     #[test]
     fn the_imitation_term_pulls_the_actor_to_the_experts_command() {
-        let expert = Some(squash_target([1.5, -0.24])); // (0.667, −0.4) squashed
-        let y = expert.unwrap();
+        let y = squash_target([1.5, -0.24]); // (0.667, −0.4) squashed
+        let expert = Some(y);
         let (start, end) = bandit(1.0, |_| 0.0, expert);
         assert!(
             (end[0] - y[0]).abs() < 0.05 && (end[1] - y[1]).abs() < 0.05,
