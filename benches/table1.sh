@@ -80,23 +80,12 @@ if [ "$rows" != ours ]; then
 fi
 python3 - "$out" "$n" <<'EOF'
 import json, sys
+sys.path.insert(0, "benches")
+from results_md import TABLE_HEADER, table_row  # one formatting of a row, for both scripts
 out, n = sys.argv[1], int(sys.argv[2])
-print("| policy | map | CAVs | failure rate [95 % CI] | collisions | off road | timeouts | mean travel time | TTC p5 | filter: braked / steered |")
-print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|")
+print(TABLE_HEADER)
 for i in range(1, n + 1):
     label, map_, cavs = open(f"{out}/{i}.label").read().rstrip("\n").split("\t")
     r = json.load(open(f"{out}/{i}.json"))
-    lo, hi = r["failure_rate_ci95"]
-    k = r["failure_kinds"]
-    travel = r.get("mean_travel_time_s")
-    travel = "–" if travel is None or travel != travel else f"{travel:.1f} s ± {r['mean_travel_time_ci95_half_s']:.1f}"
-    ttc = r.get("min_ttc_p5")
-    ttc = "–" if ttc is None or ttc != ttc else f"{ttc:.2f} s"
-    # Shares of CAV commands the safety filter replaced by braking / whose steering its lane
-    # guard replaced (ours with the filter on only).
-    f = r.get("safety_filter")
-    shares = "–" if not f or not r.get("safety") else \
-        f"{100 * f['brake_override_share']:.1f} / {100 * f['lane_correction_share']:.1f} %"
-    print(f"| {label} | {map_} | {cavs} | {100 * r['failure_rate']:.2f} % [{100 * lo:.2f}, {100 * hi:.2f}]"
-          f" | {k['collision']:,} | {k['off_road']:,} | {k['timeout']:,} | {travel} | {ttc} | {shares} |")
+    print(table_row({"policy": label, "map": map_, "cavs": cavs, "result": r}))
 EOF
