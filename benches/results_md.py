@@ -337,7 +337,7 @@ def targets_section(meta, prov, trained, unseen, maps, bench_rows, speed_runs, s
         ours = [find(trained, "ours", m, c) for c in (1, 2, 3)]
         ours = [o for o in ours if o]
         if not ours:
-            continue
+            fail(f"no rows of ours for the training map {m} (MAPS names it; check its spelling)")
         label = ours[0]["map"]
         if m == "cross4":
             target = 0.0005
@@ -411,7 +411,9 @@ def targets_section(meta, prov, trained, unseen, maps, bench_rows, speed_runs, s
                f"{verdict(allocs == 0)} |")
     # Issue 4.
     if jitter_rows:
-        misses = [r["deadline_misses"] for r in jitter_rows if r.get("deadline_misses") is not None]
+        # At 10 Hz: the realtime rows only (lockstep has no period to miss).
+        misses = [r["deadline_misses"] for r in jitter_rows
+                  if r.get("deadline_misses") is not None and "realtime" in r["measurement"]]
         if misses:
             out.append(f"| zero deadline misses at 10 Hz | {sum(misses)} | {verdict(sum(misses) == 0)} |")
         for load in ("idle", "loaded"):

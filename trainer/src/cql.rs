@@ -63,7 +63,7 @@ pub struct CqlConfig {
     /// Uniform actions per observation in the conservative term.
     pub n_uniform: usize,
     /// Policy actions per observation in the conservative term (d3rlpy draws 10 of each kind;
-    /// 2 + 2 here keep a step at ~65 ms, see the README).
+    /// 2 + 2 here keep a step at ~65 ms, see docs/EXPERIMENTS.md).
     pub n_policy: usize,
     /// Standard deviation of the policy's samples, before the squash.
     pub policy_noise: f64,
@@ -78,7 +78,7 @@ pub struct CqlConfig {
     /// step costs what a [`CqlConfig::bc_pretrain`] step does (130–250 against 25–47 steps per
     /// second per role, issue 23's runs). Issue 23 measured 0 better than 1 on three sets of the
     /// quick preset's recordings at 3,000 steps, and better than TD3+BC's weighting on one
-    /// (README, "Training, offline stage"): the critics of so short a run steer the actor away
+    /// (docs/EXPERIMENTS.md, sessions 18–19): the critics of so short a run steer the actor away
     /// from the data.
     pub q_weight: f64,
     /// Divide the actor's Q term by its batch mean magnitude (TD3+BC).
@@ -94,7 +94,7 @@ pub struct CqlConfig {
     pub bc_warmup: usize,
     /// Behaviour-cloning steps of the actor alone before the first CQL step (no critic is
     /// touched; about 12 ms a step with the default sizes, a quarter of a CQL step). Off by
-    /// default: measured in session 8 (README, offline stage), 20,000 of them before the CQL
+    /// default: measured in session 8 (docs/EXPERIMENTS.md, sessions 7–8), 20,000 of them before the CQL
     /// steps, or 50,000 alone, fit the training data far better (cloning loss down to 0.04 from
     /// 0.14) but not the held-out recordings, and did not change the deployed failure rate
     /// beyond run-to-run noise.

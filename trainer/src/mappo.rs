@@ -1996,13 +1996,14 @@ fn actor_step(
             d_mean[[r, j]] = (g * z[j] / sigma[j]) as f32;
             d_ls[j] += g * (z[j] * z[j] - 1.0);
         }
-        // The imitation term: coef · Σ_j (tanh μ_j − y_j)² / k.
+        // The imitation term: coef · Σ_j (tanh μ_j − y_j)² / k, importance-weighted as the
+        // surrogate is (prioritized replay).
         if let (Some(y), true) = (t.expert, cfg.expert_coef > 0.0) {
             for j in 0..2 {
                 let m = f64::from(pass.mean[[r, j]]).tanh();
                 let e = m - f64::from(y[j]);
-                st.imitation += cfg.expert_coef * e * e / k;
-                d_mean[[r, j]] += (cfg.expert_coef * 2.0 * e * (1.0 - m * m) / k) as f32;
+                st.imitation += wi * cfg.expert_coef * e * e / k;
+                d_mean[[r, j]] += (wi * cfg.expert_coef * 2.0 * e * (1.0 - m * m) / k) as f32;
             }
         }
     }
@@ -2705,12 +2706,10 @@ mod bandit {
             (end[0] - y[0]).abs() < 0.05 && (end[1] - y[1]).abs() < 0.05,
             "{start:?} → {end:?}, expert {y:?}"
         );
-        let (start, end) = bandit(0.0, |_| 0.0, expert);
-        assert!(
-            (end[0] - start[0]).abs() < 0.2
-                && (end[1] - start[1]).abs() < 0.2
-                && (end[0] - y[0]).abs() > 0.3,
-            "{start:?} → {end:?} without the term"
+        assert_eq!(
+            bandit(0.0, |_| 0.0, expert),
+            bandit(0.0, |_| 0.0, None),
+            "with expert_coef 0 the labels change nothing"
         );
     }
 
@@ -2724,6 +2723,6 @@ mod bandit {
             |a| -(a[0] - 0.5).powi(2) - (a[1] + 0.3).powi(2),
             expert,
         );
-        assert!(end[0] > 0.3 && end[1] < -0.15, "{start:?} → {end:?}");
+        assert!(end[0] > 0.42 && end[1] < -0.15, "{start:?} → {end:?}");
     }
 }

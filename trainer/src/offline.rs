@@ -150,7 +150,7 @@ pub struct DataConfig {
     /// off from there, and stays. 0 turns them off, the default: with 2, on the same 8 hours of
     /// recordings and seeds 1 and 2, the turning actors left the road far more (1 CAV, cross4,
     /// 1,000 seeds: 27.6 and 33.5 % failures with 109 and 185 off the road, against 27.2 and
-    /// 16.7 % with 74 and 28 without them; README, "The offline stage").
+    /// 16.7 % with 74 and 28 without them; docs/EXPERIMENTS.md, sessions 9–12).
     pub restarts: usize,
     /// Which steering angle an observation carries (issue 23): `"report"`, the default, what
     /// the deployed RSU holds — the CAV's V2I self-report, `report_latency_ms` old, the angle

@@ -710,7 +710,7 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
         )?;
     }
     let us = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.1} µs"));
-    writeln!(out, "runtime: {} ticks ({} with CAVs: tick p50 {} / p99 {}), round trip p50 {} / p99 {}, {} deadline misses, {} safety overrides (braking), {} lane-guard corrections, {} junction clearings, {} RT allocations",
+    writeln!(out, "runtime: {} ticks ({} with CAVs: tick p50 {} / p99 {}), round trip p50 {} / p99 {}, {} deadline misses, {} safety overrides (braking), {} lane-guard corrections, {} junction clearings, {} RT allocations (the table's episodes and the drawn one)",
         r["ticks"], r["tick_us"]["count"], us(&r["tick_us"]["p50_us"]), us(&r["tick_us"]["p99_us"]),
         us(&r["round_trip_us"]["p50_us"]), us(&r["round_trip_us"]["p99_us"]),
         r["deadline_misses"], r["safety_overrides"], r["safety_lane_corrections"], r["safety_clearings"], r["rt_allocations"])?;

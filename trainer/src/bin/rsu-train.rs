@@ -1026,7 +1026,7 @@ struct AllConfig {
     /// Synthetic recordings to make. The default, 48 of 10 minutes (8 hours), is what the offline
     /// actors need: on the same 3,000 gradient steps per role, 0.5 / 2 / 8 hours of recordings
     /// gave 34.9 / 19.6 / 12.3 % failures at 1 CAV (cross4, 1,000 seeds, safety filter on; a
-    /// second 8-hour run on other recordings 27.2 %; README, "The offline stage").
+    /// second 8-hour run on other recordings 27.2 %; docs/EXPERIMENTS.md, 2026-12-16 to 2026-12-17).
     recordings: u32,
     /// Minutes of traffic in each.
     minutes: f64,
@@ -1543,6 +1543,7 @@ mod tests {
     #[test]
     fn provenance_refuses_a_directory_without_a_usable_provenance() {
         let dir = std::env::temp_dir().join(format!("rsu-train-prov-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         let run = |episodes| {
             run_provenance(&ProvenanceArgs {
@@ -1584,9 +1585,11 @@ mod tests {
             serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
         assert_eq!(p["seed"], 1);
         assert_eq!(p["preset"], "full");
+        // Read back as the code reads a configuration: a field added since takes its default
+        // (the run could not have set it), a removed or renamed one is refused.
         assert_eq!(
-            p["config"],
-            serde_json::to_value(AllConfig::default()).unwrap(),
+            serde_json::from_value::<AllConfig>(p["config"].clone()).unwrap(),
+            AllConfig::default(),
             "the shipped provenance's configuration is the full preset's"
         );
     }
