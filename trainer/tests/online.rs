@@ -238,15 +238,15 @@ fn model_selection_returns_the_best_scored_actors() {
     cfg.mappo.select_episodes = 32;
     // Any higher score wins here (the margin has its own test above).
     cfg.mappo.select_z = 0.0;
-    // Scored with the filter, as re-scored below (the score without it is the same code with
-    // `safety` false).
-    cfg.mappo.select_filter = true;
-    // A start that accelerates too little: the deployed CAVs time out (−0.4 on the pre-squash
-    // bias: 31 % of 32 scored; session 21's weights are still at 28 % after 4 scorings from
-    // −0.6, and are not slowed enough by −0.2 for anything to beat them). (A steering offset, as
-    // the learning test's, no longer moves the deployed score: the safety filter's lane guard
-    // corrects it.)
-    let init = offset_start(0, -0.4);
+    // Scored without the filter (the policy alone), as re-scored below (the score with it is
+    // the same code with `safety` true).
+    cfg.mappo.select_filter = false;
+    // The learning test's start (its steering drifts; the policy alone leaves the road in about
+    // half of the scored episodes), which the update corrects. (Session 21 used a start that
+    // accelerates too little, scored with the filter; the weights of session 22 stay at 28 %
+    // from every bias offset −0.4 … −0.8 over 4 scorings, and the filter's lane guard hides a
+    // steering offset.)
+    let init = drifting_start();
     let mut scores = Vec::new();
     let learner = online::run(&cfg, Some(&init), 4, |_, r| {
         scores.extend(r.select_score);
@@ -276,7 +276,7 @@ fn model_selection_returns_the_best_scored_actors() {
         sel.score > sel.initial_score,
         "something beat the start here"
     );
-    // Re-scored by `rsu-train eval`'s code (the deployed path, safety filter on).
+    // Re-scored by `rsu-train eval`'s code (the deployed path, safety filter off).
     let dir = common::scratch("selection");
     runtime::policy::write_dir(&dir.join("w"), &learner.export()).unwrap();
     std::fs::write(
@@ -288,6 +288,7 @@ fn model_selection_returns_the_best_scored_actors() {
         episodes: 32,
         seed: trainer::mappo::SELECT_SEED0,
         config: Some(dir.join("sim.json")),
+        safety: false,
         ..trainer::eval::EvalOptions::new(dir.join("w"))
     })
     .unwrap();
@@ -491,8 +492,10 @@ fn eval_on(learner: &trainer::mappo::Learner, cfg: &OnlineConfig, seeds: &[u64])
 /// user, 1 CAV), from the shipped policy with its steering output offset by [`STEER_OFFSET`]
 /// (which then drives the empty junction about half the time), must raise the deterministic
 /// policy's mean return on 32 held-out seeds by at least 5 (a success is worth +10, leaving the
-/// road −20) and its success rate by at least 20 points. Measured with session 21's weights
-/// (layout v2, DAgger): return −2.99 → 12.76, success 0.50 → 1.00. Those weights correct a
+/// road −20) and its success rate by at least 20 points. Measured with session 22's weights
+/// (DAgger on 8× the data) at offset 1.3: return −2.45 → 11.60, success 0.53 → 0.97 (at 1.1,
+/// where session 21's started, they drive better from the start: 2.92 → 6.91). Measured with
+/// session 21's weights at 1.1: return −2.99 → 12.76, success 0.50 → 1.00. Those weights correct a
 /// small offset by themselves (0.1 and 0.3 left them at 100 %); from 1.2 or 1.5 (44 and 25 %)
 /// 480 episodes did not recover and 1.0 with 480 episodes moved success only 0.69 → 0.78.
 /// (Session 7's weights: 480 episodes at offset 0.1, −8.17 → 13.03, 0.28 → 0.97.)
@@ -547,4 +550,4 @@ fn offset_start(k: usize, offset: f32) -> [weights::WeightFile; 3] {
 
 const LEARN_EPISODES: usize = 960;
 /// The offset on the steering rate's pre-squash output of the learning test's start.
-const STEER_OFFSET: f32 = 1.1;
+const STEER_OFFSET: f32 = 1.3;
