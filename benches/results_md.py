@@ -266,12 +266,16 @@ def speed_section(d, trained):
     return out, runs, med
 
 
+def not_measured(title, flag, what):
+    """The section of an optional measurement this run did not make."""
+    return [f"## {title}", "", f"Not measured in this run: `bash benches/results.sh {flag}` adds it ({what}).", ""]
+
+
 def jitter_section(d):
     p = os.path.join(d, "jitter.jsonl")
     if not os.path.exists(p):
-        return ["## The RSU service: latency and jitter", "",
-                "Not measured in this run: `bash benches/results.sh --with-jitter` adds it (`benches/jitter.sh`: "
-                "real-time priority, about 8 minutes).", ""], None
+        return not_measured("The RSU service: latency and jitter", "--with-jitter",
+                            "`benches/jitter.sh`: real-time priority, about 8 minutes"), None
     lines = [json.loads(l) for l in open(p) if l.strip()]
     rows = [l for l in lines if "measurement" in l]
     gaps = [l for l in lines if "platform_gaps" in l]
@@ -302,9 +306,8 @@ def jitter_section(d):
 def peers_section(d):
     p = os.path.join(d, "peers.json")
     if not os.path.exists(p):
-        return ["## Against ONNX Runtime", "",
-                "Not measured in this run: `bash benches/results.sh --with-peers` adds it (`benches/peers/run.sh`: "
-                "installs onnxruntime from PyPI into a venv).", ""], None
+        return not_measured("Against ONNX Runtime", "--with-peers",
+                            "`benches/peers/run.sh`: installs onnxruntime from PyPI into a venv"), None
     r = load(p)
     ovh = r["ort_identity_overhead"]["p50_us"]
     out = ["## Against ONNX Runtime", "",

@@ -644,24 +644,39 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
     let mut session = open_session(&setup, Some(&weights), &link)?;
     let start = Instant::now();
     let mut rows = Vec::new();
+    // The episode drawn: the 3-CAV row's first (seed 1), run with its recording kept.
+    let mut drawn_episode = None;
     for cavs in 1..=3usize {
         eprintln!("demo: {} episodes with {cavs} CAV(s) …", a.episodes);
-        let results = episode::run_seeds(&setup, &mut session.link, cavs, a.episodes, 1, true);
+        let mut results = Vec::new();
+        let mut first = 1;
+        if cavs == 3 && a.episodes > 0 {
+            let (ep, rec) = episode::run(&setup, &mut session.link, cavs, 1, true);
+            results.push(ep.clone());
+            drawn_episode = Some((ep, rec));
+            first = 2;
+        }
+        results.extend(episode::run_seeds(
+            &setup,
+            &mut session.link,
+            cavs,
+            a.episodes + 1 - first,
+            first,
+            true,
+        ));
         rows.push((
             cavs,
             episode::summary(&setup, "sil", cavs, 1, &results, 0.0),
         ));
     }
     let wall = start.elapsed().as_secs_f64();
-    // One episode drawn: the 3-CAV episode of seed 1 once more, its recording kept.
-    let (ep, rec) = episode::run(&setup, &mut session.link, 3, 1, true);
     let svg_path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("..")
         .join("target")
         .join("demo")
         .join("cross4_3cavs_seed1.svg");
-    let drawn = match rec {
-        Some(rec) => {
+    let drawn = match drawn_episode {
+        Some((ep, Some(rec))) => {
             let opts = hil_sim::render::RenderOptions {
                 title: Some(format!(
                     "cross4 · SIL, {} policy · 3 CAVs · seed 1 · {:?}",
@@ -673,9 +688,11 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
             let svg = hil_sim::render::render_svg(&setup.map, &rec, &opts);
             std::fs::create_dir_all(svg_path.parent().unwrap_or(&svg_path))
                 .and_then(|()| std::fs::write(&svg_path, svg))
+                .map(|()| ep)
                 .map_err(|e| format!("cannot write {}: {e}", svg_path.display()))
         }
-        None => Err("the episode kept no recording".to_string()),
+        Some((_, None)) => Err("the episode kept no recording".to_string()),
+        None => Err("no 3-CAV episode ran".to_string()),
     };
     let r = sil_report(session)?;
     let mut out = std::io::stdout().lock();
@@ -710,12 +727,12 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
         )?;
     }
     let us = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.1} µs"));
-    writeln!(out, "runtime: {} ticks ({} with CAVs: tick p50 {} / p99 {}), round trip p50 {} / p99 {}, {} deadline misses, {} safety overrides (braking), {} lane-guard corrections, {} junction clearings, {} RT allocations (the table's episodes and the drawn one)",
+    writeln!(out, "runtime: {} ticks ({} with CAVs: tick p50 {} / p99 {}), round trip p50 {} / p99 {}, {} deadline misses, {} safety overrides (braking), {} lane-guard corrections, {} junction clearings, {} RT allocations",
         r["ticks"], r["tick_us"]["count"], us(&r["tick_us"]["p50_us"]), us(&r["tick_us"]["p99_us"]),
         us(&r["round_trip_us"]["p50_us"]), us(&r["round_trip_us"]["p99_us"]),
         r["deadline_misses"], r["safety_overrides"], r["safety_lane_corrections"], r["safety_clearings"], r["rt_allocations"])?;
     match drawn {
-        Ok(()) => writeln!(
+        Ok(ep) => writeln!(
             out,
             "one episode drawn (3 CAVs, seed 1, {:?} after {:.1} s): {}",
             ep.outcome,
