@@ -241,6 +241,11 @@ pub struct MappoConfig {
     /// expert where the reward's gradient is noise and lets it move where the reward says the
     /// expert is wrong. 0 (the default) switches it off, and no expert is asked.
     pub expert_coef: f64,
+    /// Weight of the PPO surrogate in the actors' loss (1, the default: PPO as published). 0
+    /// leaves the imitation term alone ([`MappoConfig::expert_coef`]): on-policy imitation of
+    /// the privileged expert on the states the rollouts visit, without the reward's gradient —
+    /// the ablation that tells what the reward adds to the imitation term.
+    pub surrogate_coef: f64,
     /// A fresh actor's (`--no-pretrain`) head starts with its weights ×0.01 and the bias that
     /// maps its output to 0 m/s² and 0 rad/s (CleanRL's small-std output layer). The affine
     /// squash maps 0 to the middle of the limits, −1.5 m/s² for −6…3, so a fresh head with bias
@@ -354,6 +359,7 @@ impl Default for MappoConfig {
             value_clip: None,
             time_limit: TimeLimit::Terminal,
             expert_coef: 0.0,
+            surrogate_coef: 1.0,
             centred_head: true,
             hidden: vec![256, 256],
             critic_hidden: vec![256, 256],
@@ -469,6 +475,9 @@ impl MappoConfig {
         }
         if !(self.expert_coef.is_finite() && (0.0..=1000.0).contains(&self.expert_coef)) {
             return bad("expert_coef", "must be in [0, 1000]");
+        }
+        if !(self.surrogate_coef.is_finite() && (0.0..=1000.0).contains(&self.surrogate_coef)) {
+            return bad("surrogate_coef", "must be in [0, 1000]");
         }
         if self.value_clip.is_some_and(|c| !pos(c)) {
             return bad("value_clip", "must be positive");
@@ -1984,6 +1993,7 @@ fn actor_step(
             lp += -0.5 * z[j] * z[j] - f64::from(ls[j]) - c;
         }
         let (surr, dsurr) = ppo_surrogate(lp, f64::from(t.logp), adv[i], cfg.clip);
+        let (surr, dsurr) = (cfg.surrogate_coef * surr, cfg.surrogate_coef * dsurr);
         st.loss -= wi * surr / k;
         let ratio = (lp - f64::from(t.logp)).exp();
         st.kl += ((ratio - 1.0) - (lp - f64::from(t.logp))) / k;
@@ -2581,7 +2591,7 @@ mod tests {
     #[test]
     fn bad_configurations_are_named() {
         type Spoil = fn(&mut MappoConfig);
-        let cases: [(&str, Spoil); 16] = [
+        let cases: [(&str, Spoil); 18] = [
             ("critic_warmup_explained_variance", |c| {
                 c.critic_warmup_explained_variance = Some(f64::NAN)
             }),
@@ -2600,6 +2610,8 @@ mod tests {
             ("actor_lr", |c| c.actor_lr = f64::NAN),
             ("expert_coef", |c| c.expert_coef = -1.0),
             ("expert_coef", |c| c.expert_coef = f64::INFINITY),
+            ("surrogate_coef", |c| c.surrogate_coef = -0.5),
+            ("surrogate_coef", |c| c.surrogate_coef = f64::NAN),
         ];
         for (field, spoil) in cases {
             let mut c = MappoConfig::default();
@@ -2621,8 +2633,19 @@ mod bandit {
         reward: fn([f32; 2]) -> f32,
         expert: Option<[f32; 2]>,
     ) -> ([f32; 2], [f32; 2]) {
+        bandit_with(1.0, expert_coef, reward, expert)
+    }
+
+    /// [`bandit`] with the surrogate's weight `surrogate_coef`.
+    fn bandit_with(
+        surrogate_coef: f64,
+        expert_coef: f64,
+        reward: fn([f32; 2]) -> f32,
+        expert: Option<[f32; 2]>,
+    ) -> ([f32; 2], [f32; 2]) {
         let cfg = MappoConfig {
             expert_coef,
+            surrogate_coef,
             hidden: vec![16],
             critic_hidden: vec![16],
             d_model: 0,
@@ -2724,5 +2747,27 @@ mod bandit {
             expert,
         );
         assert!(end[0] > 0.42 && end[1] < -0.15, "{start:?} → {end:?}");
+    }
+
+    /// With the surrogate's weight at 0 the reward has no say: the same weak imitation term
+    /// that the reward overrules above now takes the action to the expert's command.
+    #[test]
+    fn without_the_surrogate_only_the_expert_moves_the_actor() {
+        let y = squash_target([1.5, -0.24]);
+        let (start, end) = bandit_with(
+            0.0,
+            0.2,
+            |a| -(a[0] + 0.5).powi(2) - (a[1] - 0.3).powi(2),
+            Some(y),
+        );
+        assert!(
+            (end[0] - y[0]).abs() < 0.05 && (end[1] - y[1]).abs() < 0.05,
+            "{start:?} → {end:?}, expert {y:?}"
+        );
+        assert_eq!(
+            bandit_with(0.0, 0.2, |a| a[0], Some(y)),
+            bandit_with(0.0, 0.2, |a| -a[0], Some(y)),
+            "without the surrogate the reward changes nothing"
+        );
     }
 }
