@@ -1045,7 +1045,11 @@ struct AllConfig {
     /// episodes raised the stage's own evaluation after each iteration (docs/EXPERIMENTS.md,
     /// 2026-12-20).
     dagger: trainer::dagger::DaggerConfig,
-    /// The online stage.
+    /// The online stage: the stage's defaults (PPO as published), but with the imitation term
+    /// (`mappo.expert_coef` 1, ours) and the actor's learning rate 1e-4 instead of 1e-5. From
+    /// the shipped run's DAgger actors, the stage with its defaults never beat its start in
+    /// model selection; with both changes it did (0.92 → 0.96), while the learning rate alone
+    /// made the policy worse (docs/EXPERIMENTS.md, 2026-12-20 and 2026-12-25).
     online: OnlineConfig,
     /// Evaluation episodes per CAV count (1, 2, 3) on the deployed code path.
     eval_episodes: u64,
@@ -1072,7 +1076,14 @@ impl Default for AllConfig {
                 max_rows: 4_000_000,
                 ..trainer::dagger::DaggerConfig::default()
             },
-            online: OnlineConfig::default(),
+            online: OnlineConfig {
+                mappo: trainer::mappo::MappoConfig {
+                    actor_lr: 1e-4,
+                    expert_coef: 1.0,
+                    ..trainer::mappo::MappoConfig::default()
+                },
+                ..OnlineConfig::default()
+            },
             eval_episodes: 1000,
         }
     }
