@@ -15,6 +15,8 @@
 //! - [`sil`]: the RSU runtime as a controller, in-process (`policy`) or as an `rsu serve`
 //!   process over iceoryx2 (software in the loop).
 //! - [`record`], [`render`] (SVG) and [`dataset`] (inD-format CSV).
+//! - [`progress`]: the progress every long command shows on stderr (a bar on a terminal, a
+//!   line now and then in logs, nothing with `--json`).
 //!
 //! ```
 //! use hil_sim::{config::SimConfig, controllers, episode, map};
@@ -33,6 +35,7 @@ pub mod env;
 pub mod episode;
 pub mod geom;
 pub mod map;
+pub mod progress;
 pub mod record;
 pub mod render;
 pub mod reward;
