@@ -26,15 +26,14 @@
 //! the same results in the same order; [`summary`] is the JSON object the CLIs print.
 
 use std::collections::HashMap;
-use std::io::IsTerminal;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use runtime::wire::BevFrame;
 
 use crate::config::SimConfig;
 use crate::controllers::{CavInput, Controller, Placement, Sensing};
 use crate::map::Map;
+use crate::progress::Progress;
 use crate::record::{AgentKind, Recording};
 use crate::scenario;
 use crate::sensors::{self, Bev, Perceived};
@@ -625,86 +624,18 @@ fn hidden_conflict(world: &World, n: usize, view: &[Perceived]) -> bool {
     })
 }
 
-/// Progress of a batch of episodes on stderr: nothing for the first 2 s, then at most one line a
-/// second (redrawn in place on a terminal). Shared by the threads of [`run_many`].
-struct Progress {
-    enabled: bool,
-    tty: bool,
-    total: u64,
-    start: std::time::Instant,
-    done: AtomicU64,
-    last_print: Mutex<std::time::Instant>,
-}
-
-impl Progress {
-    fn new(total: u64, enabled: bool) -> Progress {
-        let start = std::time::Instant::now();
-        Progress {
-            enabled,
-            tty: std::io::stderr().is_terminal(),
-            total,
-            start,
-            done: AtomicU64::new(0),
-            last_print: Mutex::new(start),
-        }
-    }
-
-    /// One more episode is done.
-    fn episode_done(&self) {
-        let done = self.done.fetch_add(1, Ordering::Relaxed) + 1;
-        if !self.enabled {
-            return;
-        }
-        let now = std::time::Instant::now();
-        let elapsed = now.duration_since(self.start).as_secs_f64();
-        if elapsed <= 2.0 {
-            return;
-        }
-        // Another thread printing right now: skip this one.
-        let Ok(mut last) = self.last_print.try_lock() else {
-            return;
-        };
-        if now.duration_since(*last).as_secs_f64() <= 1.0 {
-            return;
-        }
-        *last = now;
-        let width = 30;
-        let filled = (done * width / self.total.max(1)).min(width) as usize;
-        let bar = format!(
-            "[{}{}] {done}/{} episodes, {elapsed:.0} s",
-            "=".repeat(filled),
-            " ".repeat(width as usize - filled),
-            self.total,
-        );
-        if self.tty {
-            eprint!("\r{bar}");
-        } else {
-            eprintln!("{bar}");
-        }
-    }
-
-    /// The batch is over: ends a redrawn line.
-    fn finish(&self) {
-        if self.enabled && self.tty && self.start.elapsed().as_secs_f64() > 2.0 {
-            eprintln!();
-        }
-    }
-}
-
 /// Runs episodes `seed .. seed + episodes` (episode `i` on seed `seed + i`) one after another
-/// with one controller, in episode order; with `progress`, a progress bar on stderr (after 2 s).
+/// with one controller, in episode order, counting each on `progress` (which the caller made
+/// and finishes: [`Progress::quiet`] for none).
 pub fn run_seeds(
     setup: &Setup,
     controller: &mut dyn Controller,
     cavs: usize,
     episodes: u64,
     seed: u64,
-    progress: bool,
+    progress: &Progress,
 ) -> Vec<EpisodeResult> {
-    let p = Progress::new(episodes, progress);
-    let results = run_share(setup, controller, cavs, seed, 0..episodes, &p);
-    p.finish();
-    results
+    run_share(setup, controller, cavs, seed, 0..episodes, progress)
 }
 
 /// Episodes `indices` of the batch from `seed` (episode `i` on seed `seed + i`), in that order.
@@ -720,7 +651,7 @@ fn run_share(
     for i in indices {
         let (r, _) = run(setup, controller, cavs, seed.wrapping_add(i), false);
         results.push(r);
-        progress.episode_done();
+        progress.inc(1);
     }
     results
 }
@@ -729,7 +660,8 @@ fn run_share(
 /// (called `threads` times on this thread first, so a controller that cannot be made fails the
 /// batch before any episode runs). Thread `k` runs episodes `k, k + threads, …`; the results
 /// come back in episode order, so they are the same for any `threads` as long as a
-/// controller's [`Controller::reset`] forgets everything (every controller here does).
+/// controller's [`Controller::reset`] forgets everything (every controller here does). Every
+/// thread counts its episodes on `progress`.
 pub fn run_many(
     setup: &Setup,
     make_controller: impl Fn() -> anyhow::Result<Box<dyn Controller + Send>>,
@@ -737,7 +669,7 @@ pub fn run_many(
     episodes: u64,
     seed: u64,
     threads: usize,
-    progress: bool,
+    progress: &Progress,
 ) -> anyhow::Result<Vec<EpisodeResult>> {
     if threads == 0 {
         anyhow::bail!("threads must be at least 1");
@@ -747,7 +679,6 @@ pub fn run_many(
     let mut controllers = (0..threads)
         .map(|_| make_controller())
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let p = Progress::new(episodes, progress);
     let shares: Vec<Vec<EpisodeResult>> = if threads == 1 {
         vec![run_share(
             setup,
@@ -755,7 +686,7 @@ pub fn run_many(
             cavs,
             seed,
             0..episodes,
-            &p,
+            progress,
         )]
     } else {
         std::thread::scope(|s| {
@@ -763,14 +694,13 @@ pub fn run_many(
                 .iter_mut()
                 .zip(0..)
                 .map(|(ctl, k)| {
-                    let p = &p;
                     s.spawn(move || {
                         // A copy of the map per thread: the worlds clone and drop their `Arc`s
                         // all the time, and a shared reference count (on the cache line next to
                         // the map's first fields) would be written from both cores.
                         let own = setup.private_copy();
                         let indices = (k..episodes).step_by(threads as usize);
-                        run_share(&own, ctl.as_mut(), cavs, seed, indices, p)
+                        run_share(&own, ctl.as_mut(), cavs, seed, indices, progress)
                     })
                 })
                 .collect();
@@ -780,7 +710,6 @@ pub fn run_many(
                 .collect()
         })
     };
-    p.finish();
     // Episode i is the (i / threads)-th result of thread i % threads.
     let mut iters: Vec<_> = shares.into_iter().map(Vec::into_iter).collect();
     let mut results = Vec::with_capacity(episodes as usize);

@@ -32,6 +32,7 @@ use hil_sim::config::{ConfigError, SimConfig};
 use hil_sim::controllers::Controller;
 use hil_sim::episode::{self, Setup};
 use hil_sim::map::MapError;
+use hil_sim::progress::{Mode, Progress};
 use hil_sim::sil::{FilterStats, InProcess};
 use runtime::policy::LoadError;
 use std::sync::Arc;
@@ -56,13 +57,14 @@ pub struct EvalOptions {
     pub threads: usize,
     /// JSON file overriding fields of [`hil_sim::config::SimConfig`].
     pub config: Option<PathBuf>,
-    /// A progress bar on stderr (after 2 s).
+    /// Progress on stderr ([`hil_sim::progress`]: a bar on a terminal, a line now and then
+    /// otherwise); `false` for none (`--json`).
     pub progress: bool,
 }
 
 impl EvalOptions {
     /// The defaults for `weights`: cross4, 1 CAV, 100 episodes from seed 1, safety filter on,
-    /// 2 threads, default configuration, no progress bar.
+    /// 2 threads, default configuration, no progress.
     pub fn new(weights: PathBuf) -> EvalOptions {
         EvalOptions {
             weights,
@@ -169,6 +171,13 @@ pub fn evaluate(opts: &EvalOptions) -> Result<serde_json::Value, EvalError> {
         error,
     };
     let start = Instant::now();
+    let progress = Progress::new(Mode::auto(opts.progress), "eval", opts.episodes, "episodes");
+    progress.set_message(format!(
+        "{} · {} CAV · filter {}",
+        setup.map.name,
+        opts.cavs,
+        if opts.safety { "on" } else { "off" }
+    ));
     let results = episode::run_many(
         &setup,
         make,
@@ -176,9 +185,10 @@ pub fn evaluate(opts: &EvalOptions) -> Result<serde_json::Value, EvalError> {
         opts.episodes,
         opts.seed,
         opts.threads,
-        opts.progress,
+        &progress,
     )
     .map_err(runtime_error)?;
+    progress.finish();
     let mut summary = episode::summary(
         &setup,
         "policy",

@@ -241,7 +241,7 @@ fn select_score(learner: &Learner, setup: &Setup, counts: &[usize]) -> anyhow::R
             n,
             crate::mappo::SELECT_SEED0,
             learner.cfg.threads,
-            false,
+            &hil_sim::progress::Progress::quiet(),
         )?;
         let ok = results
             .iter()

@@ -8,6 +8,7 @@ use std::process::Command;
 use hil_sim::config::SimConfig;
 use hil_sim::controllers::Controller;
 use hil_sim::episode::{self, Setup};
+use hil_sim::progress::Progress;
 use runtime::policy::{Architecture, LoadError, PolicyError};
 use trainer::eval::{evaluate, EvalError, EvalOptions};
 use weights::Role;
@@ -126,7 +127,16 @@ fn run_many_gives_every_episode_in_seed_order_on_any_number_of_threads() {
         )?))
     };
     let run = |threads| {
-        episode::run_many(&setup, make, o.cavs, o.episodes, o.seed, threads, false).unwrap()
+        episode::run_many(
+            &setup,
+            make,
+            o.cavs,
+            o.episodes,
+            o.seed,
+            threads,
+            &Progress::quiet(),
+        )
+        .unwrap()
     };
     let one = run(1);
     let seeds: Vec<u64> = one.iter().map(|r| r.seed).collect();

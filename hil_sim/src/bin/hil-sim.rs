@@ -8,6 +8,7 @@ use std::time::Instant;
 use clap::{Args, Parser, Subcommand};
 use hil_sim::config::SimConfig;
 use hil_sim::episode::{self, Setup};
+use hil_sim::progress::{Mode, Progress};
 use hil_sim::{controllers, map};
 
 #[derive(Parser)]
@@ -254,7 +255,15 @@ fn episodes(a: &EpisodesArgs) -> anyhow::Result<()> {
         }
     };
     let start = Instant::now();
-    let results = episode::run_many(&setup, make, a.cavs, a.episodes, a.seed, a.threads, true)?;
+    let progress = Progress::new(Mode::auto(!a.json), "episodes", a.episodes, "episodes");
+    progress.set_message(format!(
+        "{} · {} · {} CAV",
+        setup.map.name, a.controller, a.cavs
+    ));
+    let results = episode::run_many(
+        &setup, make, a.cavs, a.episodes, a.seed, a.threads, &progress,
+    )?;
+    progress.finish();
     let summary = episode::summary(
         &setup,
         &a.controller,
@@ -502,7 +511,17 @@ fn sil(a: &SilArgs) -> anyhow::Result<()> {
     let setup = setup(&a.common)?;
     let mut session = open_session(&setup, a.weights.as_deref(), &a.link)?;
     let start = Instant::now();
-    let results = episode::run_seeds(&setup, &mut session.link, a.cavs, a.episodes, a.seed, true);
+    let progress = Progress::new(Mode::auto(!a.json), "sil", a.episodes, "episodes");
+    progress.set_message(format!("{} · {} CAV", setup.map.name, a.cavs));
+    let results = episode::run_seeds(
+        &setup,
+        &mut session.link,
+        a.cavs,
+        a.episodes,
+        a.seed,
+        &progress,
+    );
+    progress.finish();
     let mut s = episode::summary(
         &setup,
         "sil",
@@ -648,6 +667,8 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
     let mut drawn_episode = None;
     for cavs in 1..=3usize {
         eprintln!("demo: {} episodes with {cavs} CAV(s) …", a.episodes);
+        let progress = Progress::new(Mode::auto(true), "demo", a.episodes, "episodes");
+        progress.set_message(format!("cross4 · {cavs} CAV"));
         let mut results = Vec::new();
         let mut first = 1;
         if cavs == 3 && a.episodes > 0 {
@@ -655,6 +676,7 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
             results.push(ep.clone());
             drawn_episode = Some((ep, rec));
             first = 2;
+            progress.inc(1);
         }
         results.extend(episode::run_seeds(
             &setup,
@@ -662,8 +684,9 @@ fn demo_run(a: &DemoArgs) -> anyhow::Result<()> {
             cavs,
             a.episodes + 1 - first,
             first,
-            true,
+            &progress,
         ));
+        progress.finish();
         rows.push((
             cavs,
             episode::summary(&setup, "sil", cavs, 1, &results, 0.0),
