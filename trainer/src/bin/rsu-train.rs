@@ -39,8 +39,12 @@
 //!   [--threads T] [--config FILE] [--json]`: the policy on the deployed code path (the
 //!   runtime in-process drives seeded hil_sim episodes; see `trainer::eval`), one summary object
 //!   on stdout. Exit 2 on bad input.
+//!
+//! Every stage's progress goes to stderr through [`hil_sim::progress`]: a bar on a terminal, a
+//! plain line now and then otherwise, nothing from `eval --json`. Results (warnings, the
+//! offline stage's replay lines, `error: …`) stay plain lines; stdout carries only the summary.
 
-use std::io::{IsTerminal, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -49,6 +53,7 @@ use clap::{Parser, Subcommand};
 use serde::{Deserialize, Serialize};
 use weights::Role;
 
+use hil_sim::progress::{Mode, Progress};
 use hil_sim::reward::RewardWeights;
 use trainer::cql::CqlConfig;
 use trainer::offline::{self, LogRow, LOG_COLUMNS};
@@ -152,12 +157,16 @@ fn run_dagger_stage(
     )?;
     let mut csv = String::from(DAGGER_COLUMNS);
     csv.push('\n');
-    let total = cfg.iterations;
+    let progress = Progress::new(
+        Mode::auto(true),
+        "dagger",
+        cfg.iterations as u64,
+        "iterations",
+    );
     let result = trainer::dagger::run(cfg, &online.mappo, &setups, files.as_ref(), seed, |r| {
-        eprintln!(
-            "dagger [{}/{total}] β {:.2} · {} CAV · {} rows · loss {:.4} (held out {:.4}) · rollouts {:.0} % · \
-             alone {:.1} % ({} coll, {} off, {} timeout) · {:.0} s",
-            r.iteration,
+        progress.set_message(format!(
+            "β {:.2} · {} CAV · {} rows · loss {:.4} (held out {:.4}) · rollouts {:.0} % · \
+             alone {:.1} % ({} coll, {} off, {} timeout)",
             r.beta,
             r.cavs,
             r.rows,
@@ -168,8 +177,8 @@ fn run_dagger_stage(
             r.eval_failures[0],
             r.eval_failures[1],
             r.eval_failures[2],
-            started.elapsed().as_secs_f64()
-        );
+        ));
+        progress.inc(1);
         csv.push_str(&format!(
             "{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.3}\n",
             r.iteration,
@@ -190,6 +199,7 @@ fn run_dagger_stage(
             r.seconds[2]
         ));
     })?;
+    progress.finish();
     let csv_path = out.join("dagger.csv");
     std::fs::write(&csv_path, csv)
         .with_context(|| format!("cannot write {}", csv_path.display()))?;
@@ -339,48 +349,6 @@ fn validate_online(cfg: &OnlineConfig) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Progress on stderr: a redrawn bar on a terminal, a line every 10 % otherwise.
-struct Progress {
-    tty: bool,
-    total: usize,
-    label: String,
-    started: Instant,
-}
-
-impl Progress {
-    fn tick(&self, step: usize, q: f64, bc: f64) {
-        let every = (self.total / 10).max(1);
-        let redraw = (self.total / 200).max(1);
-        if !(step == self.total
-            || (self.tty && step.is_multiple_of(redraw))
-            || step.is_multiple_of(every))
-        {
-            return;
-        }
-        let frac = step as f64 / self.total as f64;
-        let width = 30;
-        let done = (frac * width as f64) as usize;
-        let rate = step as f64 / self.started.elapsed().as_secs_f64().max(1e-9);
-        let line = format!(
-            "{:<9} [{}{}] {step}/{} {:.0} steps/s  q {q:.3}  bc {bc:.4}",
-            self.label,
-            "#".repeat(done),
-            " ".repeat(width - done),
-            self.total,
-            rate
-        );
-        let mut err = std::io::stderr().lock();
-        if self.tty {
-            let _ = write!(err, "\r{line}");
-            if step == self.total {
-                let _ = writeln!(err);
-            }
-        } else {
-            let _ = writeln!(err, "{line}");
-        }
-    }
-}
-
 fn write_outputs(out: &Path, logs: &[(Role, Vec<LogRow>)]) -> anyhow::Result<()> {
     for (role, log) in logs {
         let mut csv = String::from(LOG_COLUMNS);
@@ -480,20 +448,25 @@ fn run_offline(a: &OfflineArgs) -> anyhow::Result<serde_json::Value> {
         a.out.join("config.json"),
         serde_json::to_string_pretty(&cfg)? + "\n",
     )?;
-    let tty = std::io::stderr().is_terminal();
     let mut logs = Vec::new();
     let mut times = Vec::new();
+    let total = cfg.cql.steps;
+    // The losses in the message are formatted 200 times a run, not every step.
+    let redraw = (total / 200).max(1);
     for role in Role::ALL {
         let t = Instant::now();
-        let progress = Progress {
-            tty,
-            total: cfg.cql.steps,
-            label: role.name().to_string(),
-            started: t,
-        };
+        let progress = Progress::new(
+            Mode::auto(true),
+            &format!("offline {}", role.name()),
+            total as u64,
+            "steps",
+        );
         let mut snapshot_error = None;
         let (learner, log) = offline::train_role(role, &data, &cfg.cql, a.seed, |step, l, c| {
-            progress.tick(step, l.q1_loss, l.bc);
+            if step.is_multiple_of(redraw) || step == total {
+                progress.set_message(format!("q {:.3} · bc {:.4}", l.q1_loss, l.bc));
+            }
+            progress.set_position(step as u64);
             let every = cfg.cql.snapshot_every;
             if every > 0 && step % every == 0 && snapshot_error.is_none() {
                 let dir = a.out.join("snapshots").join(step.to_string());
@@ -502,6 +475,7 @@ fn run_offline(a: &OfflineArgs) -> anyhow::Result<serde_json::Value> {
                 }
             }
         });
+        progress.finish();
         if let Some(e) = snapshot_error {
             return Err(e);
         }
@@ -633,7 +607,7 @@ fn run_eval(a: &EvalArgs) -> anyhow::Result<()> {
         safety: !a.no_safety,
         threads: a.threads,
         config: a.config.clone(),
-        progress: true,
+        progress: !a.json,
     };
     let summary = trainer::eval::evaluate(&opts)?;
     let mut out = std::io::stdout().lock();
@@ -913,29 +887,37 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
         a.out.join("config.json"),
         serde_json::to_string_pretty(&cfg)? + "\n",
     )?;
-    let tty = std::io::stderr().is_terminal();
-    let total = cfg.mappo.episodes;
+    let progress = match cfg.mappo.agent_steps {
+        Some(b) => Progress::new(Mode::auto(true), "online", b as u64, "agent-steps"),
+        None => Progress::new(
+            Mode::auto(true),
+            "online",
+            cfg.mappo.episodes as u64,
+            "episodes",
+        ),
+    };
     let every = cfg.mappo.checkpoint_every;
     let mut rows: Vec<OnlineRow> = Vec::new();
     let mut steps_done = 0usize;
-    let learner = trainer::online::run_on(&cfg, &setups, init.as_ref(), a.seed, |learner, row| {
-        rows.push(row.clone());
-        let prev = row.episodes - row.batch_episodes;
-        if every > 0 && row.episodes / every > prev / every {
-            let dir = a
-                .out
-                .join("checkpoints")
-                .join(format!("ep_{:05}", row.episodes));
-            write_policy(&dir, &learner.export())?;
-        }
-        write_online_log(&a.out, &rows)?;
-        steps_done += row.stats.transitions;
-        let done = match cfg.mappo.agent_steps {
-            Some(b) => format!("{steps_done}/{b} agent-steps, {} episodes", row.episodes),
-            None => format!("{}/{total} episodes", row.episodes),
-        };
-        let line = format!(
-            "online [{done}] {} · {} CAV · reward {:.2} · success {:.0} %{}{} · kl {:.4} · σ {:.3} · {:.0} s",
+    let learner =
+        trainer::online::run_on(&cfg, &setups, init.as_ref(), a.seed, |learner, row| {
+            rows.push(row.clone());
+            let prev = row.episodes - row.batch_episodes;
+            if every > 0 && row.episodes / every > prev / every {
+                let dir = a
+                    .out
+                    .join("checkpoints")
+                    .join(format!("ep_{:05}", row.episodes));
+                write_policy(&dir, &learner.export())?;
+            }
+            write_online_log(&a.out, &rows)?;
+            steps_done += row.stats.transitions;
+            progress.set_message(format!(
+            "update {}{} · {} · {} CAV · reward {:.2} · success {:.0} %{}{} · kl {:.4} · σ {:.3}",
+            row.update,
+            cfg.mappo
+                .agent_steps
+                .map_or(String::new(), |_| format!(" · {} episodes", row.episodes)),
             row.map,
             row.cavs,
             row.reward,
@@ -946,19 +928,14 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
                 .map_or(String::new(), |x| format!(" · selection score {:.0} %", 100.0 * x)),
             row.stats.approx_kl,
             row.stats.std,
-            started.elapsed().as_secs_f64()
-        );
-        let mut err = std::io::stderr().lock();
-        if tty {
-            let _ = write!(err, "\r{line}\x1b[K");
-        } else {
-            let _ = writeln!(err, "{line}");
-        }
-        Ok(())
-    })?;
-    if tty {
-        eprintln!();
-    }
+        ));
+            progress.set_position(match cfg.mappo.agent_steps {
+                Some(_) => steps_done,
+                None => row.episodes,
+            } as u64);
+            Ok(())
+        })?;
+    progress.finish();
     write_policy(&a.out, &learner.export())?;
     let tail = &rows[rows.len() - rows.len().div_ceil(10)..];
     let tail_eps: usize = tail.iter().map(|r| r.batch_episodes).sum();
@@ -1181,15 +1158,20 @@ fn run_all(a: &AllArgs) -> anyhow::Result<serde_json::Value> {
     let data = a.out.join("data");
     let map = hil_sim::map::load(&cfg.map).with_context(|| format!("map {}", cfg.map))?;
     let setup = hil_sim::episode::Setup::new(map, hil_sim::config::SimConfig::default());
+    let progress = Progress::new(
+        Mode::auto(true),
+        "all: data",
+        u64::from(cfg.recordings),
+        "recordings",
+    );
+    progress.set_message(format!("{} min each", cfg.minutes));
     for i in 1..=cfg.recordings {
-        eprintln!(
-            "all: recording {i} of {} ({} min)",
-            cfg.recordings, cfg.minutes
-        );
         let seed = hil_sim::episode::sub_seed(a.seed, 0x5245_4300 + u64::from(i));
         let (rec, _) = hil_sim::dataset::record_traffic(&setup, cfg.minutes * 60.0, seed);
         hil_sim::dataset::write_recording(&data, i, &rec, &Default::default())?;
+        progress.inc(1);
     }
+    progress.finish();
     let t_data = offline::seconds_since(started);
     // 2. Offline.
     let offline_dir = a.out.join("offline");
@@ -1285,6 +1267,7 @@ fn provenance_eval(
             episodes,
             seed: 1,
             safety,
+            progress: true,
             ..trainer::eval::EvalOptions::new(dir.to_path_buf())
         };
         let s = trainer::eval::evaluate(&opts)?;
