@@ -61,9 +61,22 @@ fn recordings_to_weight_files_the_runtime_accepts() {
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary, saved);
     assert_eq!(summary["split"], "recordings");
+    // Progress outside a terminal (issue 25): no bar, and per role plain lines at least 2 s
+    // apart after its first 2 s, the last one all steps done.
+    for c in ['\r', '\x1b', '█', '░'] {
+        assert!(!stderr.contains(c), "{c:?} in stderr: {stderr:?}");
+    }
     for role in ["left", "straight", "right"] {
         let r = &summary["roles"][role];
         assert!(r["train_transitions"].as_u64().unwrap() > 0, "{role}: {r}");
+        let label = format!("offline {role}: ");
+        let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with(&label)).collect();
+        let at_most = 1 + (r["seconds"].as_f64().unwrap() / 2.0).floor() as usize;
+        assert!((1..=at_most).contains(&lines.len()), "{role}: {stderr}");
+        assert!(
+            lines[lines.len() - 1].starts_with(&format!("{label}20/20 steps in ")),
+            "{role}: {stderr}"
+        );
         assert_eq!(r["steps"], 20);
         assert!(r.get("reward_vs_dataset_pct").is_some(), "{role}: {r}");
         assert!(

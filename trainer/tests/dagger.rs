@@ -146,6 +146,8 @@ fn the_dagger_command_writes_its_outputs_and_refuses_bad_input() {
     };
     let o = dagger(good.clone());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Progress outside a terminal: plain lines, at most one per iteration (1 here) and the last.
+    common::assert_logged_progress(&o.stderr, "dagger", 2);
     for f in [
         "left.rsuw",
         "straight.rsuw",

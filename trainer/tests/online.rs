@@ -330,6 +330,8 @@ fn the_online_command_writes_its_outputs_and_refuses_bad_input() {
         "2",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Progress outside a terminal: plain lines, at most one per update (2 here) and the last.
+    common::assert_logged_progress(&o.stderr, "online", 3);
     for f in [
         "left.rsuw",
         "straight.rsuw",

@@ -63,3 +63,26 @@ pub fn simulate(secs: f64, seed: u64) -> (Recording, HashMap<u32, (Role, u8, u8)
     };
     (rec, truth)
 }
+
+/// Asserts that a command's captured stderr (not a terminal) shows progress as
+/// `hil_sim::progress` does outside one: no carriage return, escape sequence or bar character,
+/// and lines starting `LABEL: ` that end in the final one (`LABEL: N/N UNIT in …`), at most
+/// `at_most` of them. Other lines (warnings, results) are left alone.
+pub fn assert_logged_progress(stderr: &[u8], label: &str, at_most: usize) {
+    let stderr = String::from_utf8_lossy(stderr);
+    for c in ['\r', '\x1b', '█', '░'] {
+        assert!(!stderr.contains(c), "{c:?} in stderr: {stderr:?}");
+    }
+    let prefix = format!("{label}: ");
+    let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with(&prefix)).collect();
+    assert!(
+        (1..=at_most).contains(&lines.len()),
+        "1 to {at_most} `{prefix}` lines: {stderr}"
+    );
+    let last = lines[lines.len() - 1];
+    let done = last[prefix.len()..].split(' ').next().unwrap_or("");
+    assert!(
+        last.contains(" in ") && done.split_once('/').is_some_and(|(a, b)| a == b),
+        "the final line, all done: {last}"
+    );
+}
