@@ -8,8 +8,8 @@
 //!   success rate, …).
 //! - [`Mode::Log`] (stderr is a file or a pipe): a plain line now and then — when another 10 % of
 //!   the total is done or 30 s have passed since the last line, whichever comes first, never
-//!   within 2 s of the previous line (or of the start) — and a last line from [`Progress::finish`]
-//!   with the time taken. No `\r`, no escape sequences, no bar.
+//!   within 2 s of the previous line (or of the start), none at the total — and a last line from
+//!   [`Progress::finish`] with the time taken. No `\r`, no escape sequences, no bar.
 //! - [`Mode::Quiet`]: nothing at all (`--json`, or progress not wanted).
 //!
 //! Progress never goes to stdout, which carries the commands' JSON summaries. [`Progress::inc`]
@@ -80,6 +80,8 @@ const LOG_MIN_GAP: Duration = Duration::from_secs(2);
 /// to it (so it is tested without a clock).
 #[derive(Debug)]
 struct Throttle {
+    /// The total: reaching it is left to the final line.
+    total: u64,
     /// Positions between two marks (a tenth of the total, at least 1).
     step: u64,
     interval: Duration,
@@ -94,6 +96,7 @@ impl Throttle {
     fn new(total: u64, interval: Duration, min_gap: Duration) -> Throttle {
         let step = total.div_ceil(LOG_TENTHS).max(1);
         Throttle {
+            total,
             step,
             interval,
             min_gap,
@@ -103,10 +106,13 @@ impl Throttle {
     }
 
     /// Whether a line is due at position `pos`, `elapsed` after the start; if so, it counts as
-    /// printed.
+    /// printed. Never at the total or past it: [`Progress::finish`]'s line says that.
     fn due(&mut self, pos: u64, elapsed: Duration) -> bool {
         let since = elapsed.saturating_sub(self.last);
-        if since < self.min_gap || (pos < self.next_mark && since < self.interval) {
+        if pos >= self.total
+            || since < self.min_gap
+            || (pos < self.next_mark && since < self.interval)
+        {
             return false;
         }
         self.last = elapsed;
@@ -296,12 +302,14 @@ mod tests {
         assert!(!t.due(40, s(4)), "at the mark, but 1 s after the last line");
         assert!(t.due(40, s(5)));
         assert!(!t.due(45, s(6)));
-        // The positions that print over a whole batch of 100 steps at 10 a second.
+        // The positions that print over a whole batch of 100 steps at 10 a second (the 100th
+        // is the final line's).
         let mut t = Throttle::new(100, s(30), s(2));
         let printed: Vec<u64> = (1..=100)
             .filter(|&p| t.due(p, Duration::from_millis(100 * p)))
             .collect();
-        assert_eq!(printed, [20, 40, 60, 80, 100]);
+        assert_eq!(printed, [20, 40, 60, 80]);
+        assert!(!t.due(100, s(100)), "not at the total, however late");
     }
 
     #[test]
@@ -318,14 +326,15 @@ mod tests {
 
     #[test]
     fn a_small_total_marks_every_unit() {
-        // 3 DAgger iterations: each is a mark; a total of 0 does not divide by zero.
+        // 3 DAgger iterations: each is a mark (the last is the final line's); a total of 0
+        // does not divide by zero.
         let mut t = Throttle::new(3, s(30), Duration::ZERO);
         assert!(t.due(1, s(1)));
         assert!(t.due(2, s(1)));
-        assert!(t.due(3, s(1)));
+        assert!(!t.due(3, s(1)));
         let mut t = Throttle::new(0, s(30), Duration::ZERO);
-        assert!(!t.due(0, s(1)));
-        assert!(t.due(1, s(1)));
+        assert!(!t.due(0, s(100)));
+        assert!(!t.due(1, s(100)));
     }
 
     #[test]
