@@ -204,6 +204,18 @@ def table1_section(trained, unseen, episodes, seed, s):
         out += ["Ours with the filter, on maps the weights were not trained on, the same seeds and command "
                 "(`--map skew`, `town05:396`, `town07:169`: junctions of the CARLA towns built into hil_sim).",
                 "", TABLE_HEADER] + [table_row(r) for r in unseen] + [""]
+        out += ["The same rows with the episodes that a collision between background road users ended "
+                "(no CAV in it) counted apart: the CAVs' failure rate over the other episodes "
+                "(`cav_failure_rate` in the evaluation's JSON).", "",
+                "| map | CAVs | episodes ended by a background collision | CAVs' failure rate over the rest [95 % CI] |",
+                "|---|---:|---:|---|"]
+        for r in unseen:
+            x = r["result"]
+            rest = x["episodes"] - x["background_collisions"]
+            cav = "–" if x.get("cav_failure_rate") is None else rate_ci(x["cav_failure_rate"], x["cav_failure_rate_ci95"])
+            out.append(f"| {r['map']} | {r['cavs']} | {x['background_collisions']:,} of {x['episodes']:,} | "
+                       f"{cav} ({x['cav_failures']:,} of {rest:,}) |")
+        out.append("")
     else:
         out += ["Not measured in this run.", ""]
     return out
