@@ -63,9 +63,11 @@ impl Mode {
         }
     }
 
-    /// [`Mode::pick`] on this process's stderr.
+    /// [`Mode::pick`] on this process's stderr. A terminal that indicatif would not draw on
+    /// (`TERM=dumb`) counts as none, so it gets the plain lines instead of nothing.
     pub fn auto(wanted: bool) -> Mode {
-        Mode::pick(wanted, std::io::stderr().is_terminal())
+        let drawable = std::io::stderr().is_terminal() && !ProgressDrawTarget::stderr().is_hidden();
+        Mode::pick(wanted, drawable)
     }
 }
 
@@ -222,7 +224,7 @@ impl Progress {
     pub fn finish(&self) {
         self.bar.finish();
         if self.mode == Mode::Log {
-            eprintln!("{}", self.line(true));
+            eprintln!("{}", self.line(true, self.bar.position()));
         }
     }
 
@@ -235,16 +237,18 @@ impl Progress {
         let Ok(mut t) = throttle.try_lock() else {
             return;
         };
-        if t.due(self.bar.position(), self.bar.elapsed()) {
+        let pos = self.bar.position();
+        if t.due(pos, self.bar.elapsed()) {
             drop(t);
-            eprintln!("{}", self.line(false));
+            eprintln!("{}", self.line(false, pos));
         }
     }
 
     /// `LABEL: DONE/TOTAL UNIT · RATE UNIT/s · ETA T · MESSAGE`, or at the end
     /// `LABEL: DONE/TOTAL UNIT in T · RATE UNIT/s · MESSAGE` (T in seconds below a minute, else
-    /// `HH:MM:SS`). Rate and ETA are indicatif's.
-    fn line(&self, last: bool) -> String {
+    /// `HH:MM:SS`), DONE being `pos` (the position the throttle decided on: another thread may
+    /// have moved the bar since). Rate and ETA are indicatif's.
+    fn line(&self, last: bool, pos: u64) -> String {
         let total = self.bar.length().unwrap_or(0);
         let rate = HumanFloatCount(self.bar.per_sec());
         let time = if last {
@@ -266,7 +270,7 @@ impl Progress {
         format!(
             "{}: {}/{total} {}{time}{}{msg}",
             self.label,
-            self.bar.position(),
+            pos,
             self.unit,
             if msg.is_empty() { "" } else { " · " },
         )
@@ -344,13 +348,13 @@ mod tests {
         for _ in 0..10 {
             p.inc(1);
         }
-        let line = p.line(false);
+        let line = p.line(false, p.position());
         assert!(
             line.starts_with("eval: 10/40 episodes · ") && line.contains("episodes/s · ETA "),
             "{line}"
         );
         assert!(line.ends_with(" · cross4 · 1 CAV"), "{line}");
-        let last = p.line(true);
+        let last = p.line(true, p.position());
         assert!(last.starts_with("eval: 10/40 episodes in "), "{last}");
         for l in [&line, &last] {
             assert!(!l.contains(['\r', '\n', '\x1b', '█', '░']), "{l:?}");

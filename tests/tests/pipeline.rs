@@ -61,7 +61,11 @@ fn the_whole_pipeline_makes_a_policy_that_rsu_serve_runs() {
     let steps = budget["actor_gradient_steps"].as_u64().unwrap();
     assert!(steps > 0 && steps < budget["critic_gradient_steps"].as_u64().unwrap());
     let lr = budget["summed_actor_lr"].as_f64().unwrap();
-    assert!((lr - 1e-5 * 0.5 * steps as f64).abs() < 1e-15, "{budget}");
+    let rate = saved["config"]["online"]["mappo"]["actor_lr"]
+        .as_f64()
+        .unwrap();
+    assert_eq!(rate, 1e-4, "the pipeline's online stage runs at 1e-4");
+    assert!((lr - rate * 0.5 * steps as f64).abs() < 1e-15, "{budget}");
     // With the safety filter and without it.
     for key in ["eval", "eval_policy_alone"] {
         assert_eq!(saved[key]["safety_filter"], key == "eval");

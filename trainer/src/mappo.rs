@@ -244,7 +244,8 @@ pub struct MappoConfig {
     /// Weight of the PPO surrogate in the actors' loss (1, the default: PPO as published). 0
     /// leaves the imitation term alone ([`MappoConfig::expert_coef`]): on-policy imitation of
     /// the privileged expert on the states the rollouts visit, without the reward's gradient —
-    /// the ablation that tells what the reward adds to the imitation term.
+    /// the ablation that tells what the reward adds to the imitation term (with `per` off; with
+    /// it on, the critic's TD errors still choose and weight the rows). 0 needs `expert_coef` > 0.
     pub surrogate_coef: f64,
     /// A fresh actor's (`--no-pretrain`) head starts with its weights ×0.01 and the bias that
     /// maps its output to 0 m/s² and 0 rad/s (CleanRL's small-std output layer). The affine
@@ -478,6 +479,12 @@ impl MappoConfig {
         }
         if !(self.surrogate_coef.is_finite() && (0.0..=1000.0).contains(&self.surrogate_coef)) {
             return bad("surrogate_coef", "must be in [0, 1000]");
+        }
+        if self.surrogate_coef == 0.0 && self.expert_coef == 0.0 {
+            return bad(
+                "surrogate_coef",
+                "0 with expert_coef 0 leaves the actors without a gradient",
+            );
         }
         if self.value_clip.is_some_and(|c| !pos(c)) {
             return bad("value_clip", "must be positive");
@@ -1993,8 +2000,9 @@ fn actor_step(
             lp += -0.5 * z[j] * z[j] - f64::from(ls[j]) - c;
         }
         let (surr, dsurr) = ppo_surrogate(lp, f64::from(t.logp), adv[i], cfg.clip);
-        let (surr, dsurr) = (cfg.surrogate_coef * surr, cfg.surrogate_coef * dsurr);
+        // The logged loss is the surrogate's own, whatever its weight in the step.
         st.loss -= wi * surr / k;
+        let dsurr = cfg.surrogate_coef * dsurr;
         let ratio = (lp - f64::from(t.logp)).exp();
         st.kl += ((ratio - 1.0) - (lp - f64::from(t.logp))) / k;
         if (ratio - 1.0).abs() > cfg.clip {
@@ -2591,7 +2599,7 @@ mod tests {
     #[test]
     fn bad_configurations_are_named() {
         type Spoil = fn(&mut MappoConfig);
-        let cases: [(&str, Spoil); 18] = [
+        let cases: [(&str, Spoil); 19] = [
             ("critic_warmup_explained_variance", |c| {
                 c.critic_warmup_explained_variance = Some(f64::NAN)
             }),
@@ -2612,6 +2620,7 @@ mod tests {
             ("expert_coef", |c| c.expert_coef = f64::INFINITY),
             ("surrogate_coef", |c| c.surrogate_coef = -0.5),
             ("surrogate_coef", |c| c.surrogate_coef = f64::NAN),
+            ("surrogate_coef", |c| c.surrogate_coef = 0.0),
         ];
         for (field, spoil) in cases {
             let mut c = MappoConfig::default();

@@ -929,8 +929,9 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
             row.stats.approx_kl,
             row.stats.std,
         ));
+            // The last update may pass an agent-step budget: the bar stops at its total.
             progress.set_position(match cfg.mappo.agent_steps {
-                Some(_) => steps_done,
+                Some(b) => steps_done.min(b),
                 None => row.episodes,
             } as u64);
             Ok(())
