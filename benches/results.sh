@@ -22,7 +22,7 @@
 # bench/, eval_speed/, jitter.jsonl, peers.json); `python3 benches/results_md.py` rewrites
 # docs/RESULTS.md from it alone. Nothing is replaced until every measurement has finished: the
 # run measures into target/results.new/, and only then does it move it to target/results/ and the
-# new RESULTS.md into place. Full settings: about 65 minutes on this 2-core machine (1 h 06 min on 2026-12-20).
+# new RESULTS.md into place. Full settings: 35–65 minutes on this 2-core machine (1 h 06 min on 2026-12-20, 34 min on 2026-12-25 on an AVX-512 host).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
