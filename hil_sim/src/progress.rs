@@ -204,21 +204,6 @@ impl Progress {
         }
     }
 
-    /// Prints `line` on stderr above the bar (a bar is redrawn below it), or as it is without a
-    /// bar; nothing in [`Mode::Quiet`]. For progress that is worth a line of its own.
-    pub fn println(&self, line: impl AsRef<str>) {
-        match self.mode {
-            Mode::Bar => self.bar.println(line),
-            Mode::Log => eprintln!("{}", line.as_ref()),
-            Mode::Quiet => {}
-        }
-    }
-
-    /// Runs `f` with the bar cleared (for output of its own on stderr while a bar is drawn).
-    pub fn suspend<R>(&self, f: impl FnOnce() -> R) -> R {
-        self.bar.suspend(f)
-    }
-
     /// The batch is over: the bar stays at its last state; in [`Mode::Log`], a last line with
     /// the time taken.
     pub fn finish(&self) {

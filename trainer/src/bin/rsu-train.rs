@@ -887,15 +887,11 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
         a.out.join("config.json"),
         serde_json::to_string_pretty(&cfg)? + "\n",
     )?;
-    let progress = match cfg.mappo.agent_steps {
-        Some(b) => Progress::new(Mode::auto(true), "online", b as u64, "agent-steps"),
-        None => Progress::new(
-            Mode::auto(true),
-            "online",
-            cfg.mappo.episodes as u64,
-            "episodes",
-        ),
+    let (total, unit) = match cfg.mappo.agent_steps {
+        Some(b) => (b, "agent-steps"),
+        None => (cfg.mappo.episodes, "episodes"),
     };
+    let progress = Progress::new(Mode::auto(true), "online", total as u64, unit);
     let every = cfg.mappo.checkpoint_every;
     let mut rows: Vec<OnlineRow> = Vec::new();
     let mut steps_done = 0usize;
@@ -931,7 +927,7 @@ fn run_online(a: &OnlineArgs) -> anyhow::Result<serde_json::Value> {
         ));
             // The last update may pass an agent-step budget: the bar stops at its total.
             progress.set_position(match cfg.mappo.agent_steps {
-                Some(b) => steps_done.min(b),
+                Some(_) => steps_done.min(total),
                 None => row.episodes,
             } as u64);
             Ok(())
